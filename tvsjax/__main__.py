@@ -1,0 +1,5 @@
+import sys
+
+from tvsjax.cli import main
+
+sys.exit(main())
