@@ -1,0 +1,50 @@
+"""Autodiff-safe elementary functions used across the package.
+
+Each function is finite, with finite gradients, at the points where the naive formula is
+0/0 or has an infinite derivative (zero speed, zero load, zero slip). They use the
+"double-where" pattern: the unsafe operation only ever sees a safe argument, so its derivative
+in the branch that is *not* selected cannot poison the gradient with NaN.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+
+def safe_norm(x: ArrayLike, y: ArrayLike) -> Array:
+    """sqrt(x² + y²), with gradient 0 (instead of NaN) at x = y = 0."""
+    r2 = jnp.square(x) + jnp.square(y)
+    pos = r2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+
+
+def safe_sqrt(x: ArrayLike) -> Array:
+    """sqrt(max(x, 0)), with gradient 0 (instead of inf) at x <= 0."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def smooth_abs(v: ArrayLike, v0: ArrayLike) -> Array:
+    """|v| for |v| >= v0, and the C¹ parabola (v² + v0²)/(2·v0) inside, so the result is >= v0/2.
+
+    Used as the denominator of slip quantities near standstill (`kinematics`): exactly the
+    physical speed above `v0`, bounded away from zero below it.
+    """
+    a = jnp.abs(v)
+    return jnp.where(a >= v0, a, (jnp.square(v) + jnp.square(v0)) / (2.0 * v0))
+
+
+def expm1_over_x(x: ArrayLike) -> Array:
+    """(e^x − 1)/x, equal to 1 at x = 0, smooth with exact derivatives near 0."""
+    small = jnp.abs(x) < 1e-3
+    xs = jnp.where(small, 1.0, x)
+    return jnp.where(small, 1.0 + x / 2.0 + jnp.square(x) / 6.0, jnp.expm1(xs) / xs)
+
+
+def sin2_over_x2(x: ArrayLike) -> Array:
+    """sin²(x)/x², equal to 1 at x = 0 (Taylor series near 0)."""
+    small = jnp.abs(x) < 1e-3
+    xs = jnp.where(small, 1.0, x)
+    return jnp.where(small, 1.0 - jnp.square(x) / 3.0, jnp.square(jnp.sin(xs) / xs))
