@@ -1,0 +1,443 @@
+r"""The PER22 torque vectoring controller (TVS_SPEC 6 and 7) as a pure function of one step.
+
+Called every `ControllerParams.period` = 15 ms (zero-order hold to the plant). One call reads
+the measurements and the driver's inputs and runs, in order:
+
+1. steering model: steering-wheel angle -> tire angles θ_l, θ_r (TVS_SPEC 2);
+2. yaw reference: $r_{des} = \theta_{avg}V/(L + K_uV^2)$, limited to the friction-limited
+   spline $r_{max}(V)$ (PCHIP), $r_{ref} = \mathrm{sign}(r_{des})\min(|r_{des}|, r_{max})$
+   (TVS_SPEC 6);
+3. PI with anti-windup and tracking (back-calculation) on $e = r_{ref} - r$ (TVS_SPEC 6);
+4. estimated loads (static + aero + quasi-static transfer from measured accelerations) and the
+   controller's own tire estimates $F_{y,i}$ (scaled by `mu_factor_y`) and $F_{x,max,i}$
+   (scaled by `mu_factor_x`) (TVS_SPEC 4, surface-scaling decision);
+5. constraint generation: slip, power, RPM and motor-response limits, low-speed regen rule
+   (TVS_SPEC 7), the anti-windup clamp of u to [a⁻, a⁺] (general form of TVS_SPEC 6);
+6. allocation through `tvsjax.allocator` (differentiable by default; exact qpsolvers for
+   validation), or the no-torque-vectoring baseline (equal split of the pedal torque, same
+   limits);
+7. zero torque when braking (d < 0) with the motor below 85 rad/s.
+
+Conventions (TVS_SPEC 0): SAE axes, r > 0 right turn, wheel order FL, FR, RL, RR, torques in
+N·m at the motor shaft, positive driving.
+
+**Decisions** beyond the spec, all documented at the function that makes them:
+
+- the controller's F_y estimate uses the measured slip ratio as well as the slip angle
+  (the wheel speeds are measured, so the combined-slip model can use them);
+- the slip limit is floored at 0, $T_{SL} = \max(F_{x,max} - T_b/R_{eff}, 0)/C_{T2F}$, so heavy
+  mechanical braking cannot produce lb > ub from the slip limit alone;
+- the tracking term uses the clamped u that was sent to the allocator (the spec reassigns u
+  when it clamps it).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+import equinox as eqx
+import interpax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+from tvsjax import allocator as _alloc
+from tvsjax import steering as _steering
+from tvsjax import tire as _tire
+from tvsjax._numerics import safe_norm
+from tvsjax.kinematics import Geometry, wheel_slip
+from tvsjax.steering import SteeringParams
+from tvsjax.tire import TireParams
+
+G = 9.81
+"""Gravity [m/s²] used by the controller (K_u = 0.24/g, TVS_SPEC 6)."""
+
+
+def _f(x: ArrayLike) -> Array:
+    return jnp.asarray(x, dtype=float)
+
+
+class Allocation(enum.Enum):
+    """How the controller turns its yaw-acceleration target into four torques."""
+
+    DIFFERENTIABLE = "differentiable"  # tvsjax.allocator.solve (JAX, differentiable)
+    EXACT = "exact"  # tvsjax.allocator exact qpsolvers LP via a host callback (validation)
+    EQUAL = "equal"  # no torque vectoring: pedal torque split equally, same limits
+
+
+class ControllerParams(eqx.Module):
+    """What the controller believes about the car, and its gains (TVS_SPEC 1, 6, 7, 9).
+
+    Separate from the plant's parameters on purpose: the controller is a model of the car.
+    All fields are array leaves except `period` (the controller period [s], static because it
+    sets the number of plant steps per controller step).
+
+    Gains and reference (tuning targets): `p_gain`, `i_gain`, `t_gain` (P = 30 [1/s],
+    I = 30 [1/s²], T = 100 [1/s]); `yaw_v` [m/s] and `yaw_rmax` [rad/s], the knots and values of
+    the friction-limited yaw-rate spline (`V_target`, `max_yaw_field`); `ku` [s²/m] = 0.24/g.
+
+    Car model: `geometry`, `steering`, `tire` (the controller's own copies), `j_z` = 75 kg·m²
+    (`J_z`), `r_eff` [m], `gear_ratio` (4,), `c_t2f` (4,) [1/m] (`T2F`), `eta_m`, `p_motor` [W],
+    `t_motor` [N·m], `omega_regen_min` [rad/s], `p_batt`, `p_regen` [W], `tau_motor` [s] (motor
+    response time constant of T_ML; 0 disables it), `k_limit` [-], `mu_factor_y`,
+    `mu_factor_x` [-] (surface scaling of the F_y and F_xmax estimates), `brake_coef` (4,)
+    [N·m/MPa]. Load estimate: `mass` [kg], `cog_height` [m], `cla` [m²], `rho_air` [kg/m³],
+    `roll_split_front` [-] (front share of the lateral load transfer).
+    """
+
+    p_gain: Array
+    i_gain: Array
+    t_gain: Array
+    yaw_v: Array
+    yaw_rmax: Array
+    ku: Array
+    geometry: Geometry
+    steering: SteeringParams
+    tire: TireParams
+    j_z: Array
+    r_eff: Array
+    gear_ratio: Array
+    c_t2f: Array
+    eta_m: Array
+    p_motor: Array
+    t_motor: Array
+    omega_regen_min: Array
+    p_batt: Array
+    p_regen: Array
+    tau_motor: Array
+    k_limit: Array
+    mu_factor_y: Array
+    mu_factor_x: Array
+    brake_coef: Array
+    mass: Array
+    cog_height: Array
+    cla: Array
+    rho_air: Array
+    roll_split_front: Array
+    period: float = eqx.field(static=True, default=0.015)
+
+    @classmethod
+    def per22(cls, **overrides) -> ControllerParams:
+        """PER22's controller as in `startup.m` (TVS_SPEC 1, 6, 7); keyword overrides."""
+        values = dict(
+            p_gain=_f(30.0),
+            i_gain=_f(30.0),
+            t_gain=_f(100.0),
+            yaw_v=_f([0.0, 3.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 31.0]),
+            yaw_rmax=_f([1.34, 1.34, 1.34, 1.66, 1.14, 1.24, 0.754, 0.849, 0.85, 0.85]),
+            ku=_f(0.24 / G),
+            geometry=Geometry.per22(),
+            steering=SteeringParams.per22(),
+            tire=TireParams.per22(),
+            j_z=_f(75.0),
+            r_eff=_f(0.2228169),
+            gear_ratio=_f([6.63043, 6.63043, 7.95652, 7.95652]),
+            c_t2f=_f([29.0, 29.0, 35.0, 35.0]),
+            eta_m=_f(0.85),
+            p_motor=_f(15000.0),
+            t_motor=_f(25.0),
+            omega_regen_min=_f(85.0),
+            p_batt=_f(60e3),
+            p_regen=_f(10e3),
+            tau_motor=_f(0.0),
+            k_limit=_f(3.461),
+            mu_factor_y=_f(2.0 / 3.0),
+            mu_factor_x=_f(1.0),
+            brake_coef=_f([61.3278, 61.3278, 40.5366, 40.5366]),
+            mass=_f(296.0),
+            cog_height=_f(0.295),
+            cla=_f(2.157),
+            rho_air=_f(1.225),
+            roll_split_front=_f(0.5),
+        )
+        unknown = set(overrides) - set(values) - {"period"}
+        if unknown:
+            raise TypeError(f"unknown ControllerParams field(s): {sorted(unknown)}")
+        values.update(overrides)
+        return cls(**values)
+
+
+class Measurement(eqx.Module):
+    """What the controller senses (perfect by default; the simulator may add noise/delay).
+
+    `vx`, `vy` [m/s] body velocity, `r` [rad/s] yaw rate, `omega` (4,) wheel speeds [rad/s],
+    `ax`, `ay` [m/s²] body accelerations (for the load estimate), `steer_wheel` [rad].
+    """
+
+    vx: Array
+    vy: Array
+    r: Array
+    omega: Array
+    ax: Array
+    ay: Array
+    steer_wheel: Array
+
+
+class ControllerState(eqx.Module):
+    """PI and allocation memory between controller steps (TVS_SPEC 6)."""
+
+    x_i: Array  # integral state [rad/s²]
+    x_t: Array  # tracking (back-calculation) state [rad/s²]
+    w: Array  # 1 integrate, 0 wound up
+    u_prev: Array  # clamped yaw-acceleration command sent to the allocator [rad/s²]
+    a_ach_prev: Array  # yaw acceleration the last allocation achieved (controller model)
+    t_prev: Array  # (4,) last torques [N·m]
+
+    @classmethod
+    def initial(cls) -> ControllerState:
+        z = _f(0.0)
+        return cls(x_i=z, x_t=z, w=_f(1.0), u_prev=z, a_ach_prev=z, t_prev=jnp.zeros(4))
+
+
+class ControllerOutput(eqx.Module):
+    """Per-step diagnostics; `torque` (4,) [N·m] is the command to the motors."""
+
+    torque: Array
+    r_des: Array
+    r_ref: Array
+    error: Array
+    u: Array
+    a_ach: Array
+    lb: Array
+    ub: Array
+    fy_est: Array
+    fz_est: Array
+    status: Array  # allocator status code (0 optimal, see tvsjax.allocator)
+    wound_up: Array  # 1 when the anti-windup clamp was active
+
+
+# --- stages -----------------------------------------------------------------------------------
+
+
+def yaw_rate_limit(cp: ControllerParams, speed: ArrayLike) -> Array:
+    """Friction-limited yaw rate r_max(V) [rad/s]: PCHIP through (`yaw_v`, `yaw_rmax`), held
+    constant outside the knot range (TVS_SPEC 6)."""
+    v = jnp.clip(speed, cp.yaw_v[0], cp.yaw_v[-1])
+    shape = jnp.shape(v)
+    out = interpax.interp1d(jnp.reshape(v, (-1,)), cp.yaw_v, cp.yaw_rmax, method="monotonic")
+    return jnp.reshape(out, shape)
+
+
+def yaw_reference(cp: ControllerParams, theta_avg: ArrayLike, speed: ArrayLike):
+    """(r_des, r_ref) [rad/s]: time-optimal steady-state yaw rate and its friction limit.
+
+    $r_{des} = \\theta_{avg}V/(l_f + l_r + K_uV^2)$ (Smith et al. eq. 25; TVS_SPEC 6), and
+    $r_{ref} = \\mathrm{clip}(r_{des}, -r_{max}(V), r_{max}(V))$, which equals
+    sign(r_des)·min(|r_des|, r_max).
+    """
+    r_des = theta_avg * speed / (cp.geometry.wheelbase + cp.ku * jnp.square(speed))
+    r_max = yaw_rate_limit(cp, speed)
+    return r_des, jnp.clip(r_des, -r_max, r_max)
+
+
+def estimated_loads(cp: ControllerParams, speed: ArrayLike, ax: ArrayLike, ay: ArrayLike) -> Array:
+    """Controller's normal-load estimate [N], (4,): static + downforce + quasi-static transfer.
+
+    Static loads from the axle distances; downforce ½ρC_lAV² split like the static load
+    (centre of pressure at the CoG); longitudinal transfer m·a_x·h/L off the front; lateral
+    transfer m·a_y·h split front/rear by `roll_split_front` over each axle's track (a_y > 0 to
+    the right loads the left wheels). Floored at 0.
+    """
+    geo = cp.geometry
+    L = geo.wheelbase
+    weight = cp.mass * G + 0.5 * cp.rho_air * cp.cla * jnp.square(speed)
+    front = weight * geo.lr / L / 2.0
+    rear = weight * geo.lf / L / 2.0
+    dlong = cp.mass * ax * cp.cog_height / L / 2.0
+    dlat = cp.mass * ay * cp.cog_height
+    dlat_f = cp.roll_split_front * dlat / (2.0 * geo.sf)
+    dlat_r = (1.0 - cp.roll_split_front) * dlat / (2.0 * geo.sr)
+    fz = jnp.stack(
+        [
+            front - dlong + dlat_f,
+            front - dlong - dlat_f,
+            rear + dlong + dlat_r,
+            rear + dlong - dlat_r,
+        ]
+    )
+    return jnp.maximum(fz, 0.0)
+
+
+def moment_arms(cp: ControllerParams, theta_l: ArrayLike, theta_r: ArrayLike):
+    """Moment arms (x_i, y_i) [m] of the tire-axis forces about the CoG (TVS_SPEC 7).
+
+    M_z = Σ x_i·F_xi + Σ y_i·F_yi, positive for a right turn.
+    """
+    g = cp.geometry
+    cl, sl = jnp.cos(theta_l), jnp.sin(theta_l)
+    cr, sr = jnp.cos(theta_r), jnp.sin(theta_r)
+    x = jnp.stack([g.sf * cl + g.lf * sl, -g.sf * cr + g.lf * sr, g.sr, -g.sr])
+    y = jnp.stack([g.lf * cl - g.sf * sl, g.lf * cr + g.sf * sr, -g.lr, -g.lr])
+    return x, y
+
+
+def motor_rpm_torque_limit(omega_m: ArrayLike) -> Array:
+    """Motor torque available at speed ω_m [rad/s] from the current limit (TVS_SPEC 7) [N·m].
+
+    I_max = 70 A below 7000 rpm, else the root of the voltage fit; T = (a_t I² + b_t I + c_t)/100
+    floored at 0 (the fit is in N·cm). 25.9 N·m below 7000 rpm, 17.4 at 8000, 0 at 10452 rpm.
+    """
+    a_v, b_v = 0.2667, -66.353
+    a_t, b_t, c_t = -0.0987, 45.799, -129.65
+    n = jnp.abs(omega_m) * 60.0 / (2.0 * math.pi)
+    disc = b_v**2 - 4.0 * a_v * (10452.0 - n)
+    disc_safe = jnp.where(disc > 0, disc, 1.0)
+    i_root = jnp.where(disc > 0, (-b_v - jnp.sqrt(disc_safe)) / (2.0 * a_v), 0.0)
+    i_root = jnp.maximum(i_root, 0.0)
+    i_max = jnp.where(n < 7000.0, 70.0, i_root)
+    return jnp.maximum((a_t * i_max**2 + b_t * i_max + c_t) / 100.0, 0.0)
+
+
+def torque_bounds(
+    cp: ControllerParams,
+    fx_max: ArrayLike,
+    omega_m: ArrayLike,
+    brake_torque: ArrayLike,
+    t_prev: ArrayLike,
+):
+    """Per-motor torque bounds (lb, ub) [N·m] (TVS_SPEC 7).
+
+    ub = min(T_SL, T_PL, T_max, T_ML+, T_RPM), lb = max(−T_SL, −T_PL, −T_max, T_ML−), and
+    lb := 0.001 where ω_m < ω_regen_min and lb < 0. **Decision:** T_SL is floored at 0
+    (module docstring). T_ML± = ±T_max(1 − e^(−f/τ)) + T_prev·e^(−f/τ); τ = 0 gives e^(−f/τ) = 0,
+    i.e. no response limit, with finite gradients.
+    """
+    t_sl = jnp.maximum(fx_max - jnp.abs(brake_torque) / cp.r_eff, 0.0) / cp.c_t2f
+    w = jnp.abs(omega_m)
+    w_safe = jnp.maximum(w, 1e-3)
+    t_pl = cp.p_motor * cp.eta_m / w_safe
+    pos = cp.tau_motor > 0
+    decay = jnp.where(pos, jnp.exp(-cp.period / jnp.where(pos, cp.tau_motor, 1.0)), 0.0)
+    t_ml_hi = cp.t_motor * (1.0 - decay) + t_prev * decay
+    t_ml_lo = -cp.t_motor * (1.0 - decay) + t_prev * decay
+    t_rpm = motor_rpm_torque_limit(omega_m)
+    ub = jnp.minimum(jnp.minimum(jnp.minimum(t_sl, t_pl), cp.t_motor), jnp.minimum(t_ml_hi, t_rpm))
+    lb = jnp.maximum(jnp.maximum(-t_sl, -t_pl), jnp.maximum(-cp.t_motor, t_ml_lo))
+    lb = jnp.where((w < cp.omega_regen_min) & (lb < 0), 0.001, lb)
+    return lb, ub
+
+
+def _equal_split(cp: ControllerParams, d, lb, ub, omega_m):
+    """No-TV baseline: T_i = d·T_max on every motor, clipped to [lb, ub], then scaled so the
+    electrical power stays within [−p_regen, d·p_batt] (d >= 0) or [d·p_regen, 0] (d < 0)."""
+    t = jnp.clip(d * cp.t_motor, lb, ub)
+    power = jnp.sum(t * omega_m) / cp.eta_m
+    hi = jnp.where(d >= 0, d * cp.p_batt, 0.0)
+    lo = jnp.where(d >= 0, -cp.p_regen, d * cp.p_regen)
+    excess_hi = power > hi
+    excess_lo = power < lo
+    scale = jnp.where(
+        excess_hi,
+        hi / jnp.where(excess_hi, power, 1.0),
+        jnp.where(excess_lo, lo / jnp.where(excess_lo, power, 1.0), 1.0),
+    )
+    return t * jnp.clip(scale, 0.0, 1.0)
+
+
+def step(
+    cp: ControllerParams,
+    state: ControllerState,
+    meas: Measurement,
+    d: ArrayLike,
+    brake_pressure: ArrayLike,
+    *,
+    allocation: Allocation = Allocation.DIFFERENTIABLE,
+    allocator_config: _alloc.AllocatorConfig | None = None,
+) -> tuple[ControllerState, ControllerOutput]:
+    """One controller step (TVS_SPEC 6–7). Pure; single vehicle; vmap to batch.
+
+    Args:
+        cp: controller parameters.
+        state: memory from the previous step (`ControllerState.initial()` at start).
+        meas: sensed vehicle state.
+        d: driver input in [−1, 1] (> 0 accelerator, < 0 regen; mechanical brakes below −0.5
+            are the plant's, their torque enters the slip limit through `brake_pressure`).
+        brake_pressure: brake-line pressure [MPa].
+        allocation: differentiable (default), exact (validation) or equal split (no TV).
+        allocator_config: settings of the differentiable allocator.
+
+    Returns the next state and the step's outputs (motor torque command first).
+    """
+    if allocator_config is None:
+        allocator_config = _alloc.AllocatorConfig()
+    f = cp.period
+    d = jnp.asarray(d, dtype=float)
+
+    theta_l, theta_r = _steering.tire_angles(cp.steering, meas.steer_wheel)
+    steer4 = jnp.stack([theta_l, theta_r, jnp.zeros_like(theta_l), jnp.zeros_like(theta_l)])
+    speed = safe_norm(meas.vx, meas.vy)
+    r_des, r_ref = yaw_reference(cp, 0.5 * (theta_l + theta_r), speed)
+    e = r_ref - meas.r
+
+    x_i = state.x_i + f * cp.i_gain * e * state.w
+    x_t = state.x_t + f * cp.t_gain * (state.a_ach_prev - state.u_prev)
+    u_raw = cp.p_gain * e + x_i + x_t
+
+    fz = estimated_loads(cp, speed, meas.ax, meas.ay)
+    slips = wheel_slip(cp.geometry, meas.vx, meas.vy, meas.r, steer4, meas.omega, cp.r_eff)
+    _, fy = _tire.tire_forces(cp.tire, fz, slips.alpha, slips.slip)
+    fy = cp.mu_factor_y * fy
+    fxm = cp.mu_factor_x * _tire.fx_max(cp.tire, fz, slips.alpha, cp.k_limit)
+
+    omega_m = cp.gear_ratio * meas.omega
+    brake_torque = cp.brake_coef * brake_pressure
+    lb, ub = torque_bounds(cp, fxm, omega_m, brake_torque, state.t_prev)
+
+    arm_x, arm_y = moment_arms(cp, theta_l, theta_r)
+    yaw_from_fy = jnp.sum(arm_y * fy) / cp.j_z
+    coef = arm_x * cp.c_t2f / cp.j_z
+    a_hi = jnp.sum(jnp.maximum(coef * lb, coef * ub)) + yaw_from_fy
+    a_lo = jnp.sum(jnp.minimum(coef * lb, coef * ub)) + yaw_from_fy
+    a_lo = jnp.minimum(a_lo, a_hi)
+    u = jnp.clip(u_raw, a_lo, a_hi)
+    w = ((u_raw < a_hi) & (u_raw > a_lo)).astype(u.dtype)
+
+    if allocation is Allocation.EQUAL:
+        torque = _equal_split(cp, d, lb, ub, omega_m)
+        a_ach = jnp.sum(coef * torque) + yaw_from_fy
+        status = jnp.zeros((), dtype=jnp.int32)
+    else:
+        problem = _alloc.build_problem(
+            lb=lb,
+            ub=ub,
+            omega_m=omega_m,
+            c_t2f=cp.c_t2f,
+            arm_x=arm_x,
+            arm_y=arm_y,
+            fy=fy,
+            J=cp.j_z,
+            u=u,
+            d=d,
+            p_batt=cp.p_batt,
+            p_regen=cp.p_regen,
+            eta_m=cp.eta_m,
+            t_prev=state.t_prev,
+        )
+        if allocation is Allocation.DIFFERENTIABLE:
+            res = _alloc.solve(problem, allocator_config)
+        else:
+            res = _alloc.exact_callback(problem)
+        torque = res.torque
+        status = jnp.asarray(res.status, dtype=jnp.int32)
+
+    low_speed_braking = (d < 0) & (jnp.abs(omega_m) < cp.omega_regen_min)
+    torque = jnp.where(low_speed_braking, 0.0, torque)
+    a_ach = jnp.sum(coef * torque) + yaw_from_fy
+
+    new_state = ControllerState(x_i=x_i, x_t=x_t, w=w, u_prev=u, a_ach_prev=a_ach, t_prev=torque)
+    out = ControllerOutput(
+        torque=torque,
+        r_des=r_des,
+        r_ref=r_ref,
+        error=e,
+        u=u,
+        a_ach=a_ach,
+        lb=lb,
+        ub=ub,
+        fy_est=fy,
+        fz_est=fz,
+        status=status,
+        wound_up=1.0 - w,
+    )
+    return new_state, out

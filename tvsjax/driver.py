@@ -1,0 +1,116 @@
+"""Driver model: pedal from a speed-tracking PI, steering from a profile or a path follower.
+
+- Pedal d ∈ [−1, 1]: PI on the speed error (conditional integration as anti-windup), blended
+  with the manoeuvre's pedal override (`Manoeuvre.pedal_w` = 1 fixes the pedal). Mechanical
+  brakes act below d = −0.5 (TVS_SPEC 5): brake-line pressure rises linearly from 0 at
+  d = −0.5 to `brake_pressure_max` at d = −1.
+- Steering: the manoeuvre's steering-wheel-angle profile, or (`Manoeuvre.path_w` = 1) pure
+  pursuit on the manoeuvre's path: look ahead l_d = max(l_min, t_la·V) along the path from
+  the nearest point (searched in a window ahead of the last one, so multi-lap paths work),
+  curvature κ = 2·y_b/l², road-wheel angle atan(L·κ), converted to a steering-wheel angle with
+  the rack's small-angle ratio (TVS_SPEC 2: dθ/dϑ = slope·25.4·S3).
+
+Frames: ground x forward at start, y right, heading ψ > 0 clockwise (TVS_SPEC 0).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+from tvsjax import manoeuvres as _man
+from tvsjax.manoeuvres import Manoeuvre
+from tvsjax.steering import SteeringParams
+
+
+def _f(x: ArrayLike) -> Array:
+    return jnp.asarray(x, dtype=float)
+
+
+class DriverParams(eqx.Module):
+    """Driver gains [ASSUMED]: `kp` [1/(m/s)], `ki` [1/m], `brake_pressure_max` [MPa],
+    `wheelbase` [m] used by pure pursuit, `steering` (rack fit for the ratio)."""
+
+    kp: Array
+    ki: Array
+    brake_pressure_max: Array
+    wheelbase: Array
+    steering: SteeringParams
+
+    @classmethod
+    def default(cls) -> DriverParams:
+        return cls(
+            kp=_f(0.4),
+            ki=_f(0.4),
+            brake_pressure_max=_f(8.0),
+            wheelbase=_f(0.7922471 + 0.7828529),
+            steering=SteeringParams.per22(),
+        )
+
+
+class DriverState(eqx.Module):
+    speed_integral: Array  # ∫ speed error dt [m]
+    path_s: Array  # arc length of the nearest path point [m]
+
+    @classmethod
+    def initial(cls) -> DriverState:
+        return cls(speed_integral=_f(0.0), path_s=_f(0.0))
+
+
+class DriverCommand(eqx.Module):
+    pedal: Array  # d ∈ [−1, 1]
+    steer_wheel: Array  # [rad]
+    brake_pressure: Array  # [MPa]
+    target_speed: Array  # [m/s]
+
+
+def _pure_pursuit(dp: DriverParams, ds: DriverState, m: Manoeuvre, x, y, psi, speed):
+    s = m.path_s
+    d2 = jnp.square(m.path_x - x) + jnp.square(m.path_y - y)
+    window = (s >= ds.path_s - 2.0) & (s <= ds.path_s + 10.0)
+    idx = jnp.argmin(jnp.where(window, d2, jnp.inf))
+    s_near = s[idx]
+    look = jnp.maximum(m.lookahead_min, m.lookahead_time * speed)
+    s_t = s_near + look
+    px = jnp.interp(s_t, s, m.path_x)
+    py = jnp.interp(s_t, s, m.path_y)
+    dx, dy = px - x, py - y
+    bx = jnp.cos(psi) * dx + jnp.sin(psi) * dy
+    by = -jnp.sin(psi) * dx + jnp.cos(psi) * dy
+    l2 = jnp.maximum(jnp.square(bx) + jnp.square(by), 1e-6)
+    kappa = 2.0 * by / l2
+    road_wheel = jnp.arctan(dp.wheelbase * kappa)
+    ratio = dp.steering.slope * 25.4 * dp.steering.coef[2]  # deg tire per deg wheel at 0
+    return road_wheel / ratio, s_near
+
+
+def step(
+    dp: DriverParams,
+    ds: DriverState,
+    m: Manoeuvre,
+    t: ArrayLike,
+    x: ArrayLike,
+    y: ArrayLike,
+    psi: ArrayLike,
+    speed: ArrayLike,
+    dt: float,
+) -> tuple[DriverState, DriverCommand]:
+    """One driver update at time t [s] from the car's pose and speed; `dt` is the period."""
+    v_target = _man.target_speed_at(m, t)
+    err = v_target - speed
+    d_raw = dp.kp * err + dp.ki * ds.speed_integral
+    saturated = ((d_raw >= 1.0) & (err > 0)) | ((d_raw <= -1.0) & (err < 0))
+    integral = ds.speed_integral + jnp.where(saturated, 0.0, err * dt)
+    d_pi = jnp.clip(d_raw, -1.0, 1.0)
+    p_val, p_w = _man.pedal_at(m, t)
+    d = jnp.clip((1.0 - p_w) * d_pi + p_w * p_val, -1.0, 1.0)
+    # hold the integrator while the pedal is overridden
+    integral = jnp.where(p_w > 0.5, ds.speed_integral, integral)
+    brake = dp.brake_pressure_max * jnp.clip((-d - 0.5) / 0.5, 0.0, 1.0)
+
+    sw_path, s_near = _pure_pursuit(dp, ds, m, x, y, psi, speed)
+    sw = m.path_w * sw_path + (1.0 - m.path_w) * _man.steer_at(m, t)
+    new = DriverState(speed_integral=integral, path_s=jnp.where(m.path_w > 0, s_near, 0.0))
+    return new, DriverCommand(pedal=d, steer_wheel=sw, brake_pressure=brake, target_speed=v_target)
