@@ -1,0 +1,218 @@
+"""Key performance indicators of one simulated run, computed inside jit from its trace.
+
+All reductions are masked to the manoeuvre's window, so runs of different lengths and kinds
+share one batch; every KPI is finite (a KPI that does not apply to a manoeuvre, like the time
+to 75 m of a skidpad run, takes a documented fallback value and its `*_reached` flag is 0).
+Most KPIs are differentiable almost everywhere (the tuner trains on them); the threshold
+crossings are interpolated linearly between samples so that their times move smoothly.
+
+Definitions (`Trace` fields in SI units; windows in seconds of simulation time t):
+
+- `yaw_rms` [rad/s]: RMS of r − r_ref over t_event <= t <= duration.
+- `ay_peak` [m/s²]: max |a_y| over the run; `ay_steady` [m/s²]: mean a_y over the last
+  `STEADY_WINDOW` s of the manoeuvre.
+- `beta_peak` [rad]: max |β|, β = atan2(V_y, V_x) body sideslip.
+- `understeer_gradient` [deg/g]: slope K of δ_avg − L·r/V against a_y/g (the single-track
+  relation δ = L/R + K·a_y) by least squares over samples after t_event with speed > 2 m/s and
+  |a_y| <= `LINEAR_AY` (linear range); meaningful for ramp steer at constant speed.
+- `yaw_gain` [1/s]: steady r / steering-wheel angle over the steady window.
+- `responsiveness` [1/s]: slope of r against the road-wheel angle δ_avg over the first
+  `RESPONSE_WINDOW` = 0.2 s after t_event (seed 001, section 5.8 and Table 6).
+- `time_to_75m` [s]: time at which the distance travelled reaches 75 m (duration if never,
+  `reached_75m` = 0).
+- `braking_distance` [m]: distance from t_event until the speed first drops below
+  `STOP_SPEED` (distance to the end of the run if it never does, `stopped` = 0).
+- `torque_chatter` [N·m/s]: total variation of the four motor torques per second,
+  Σ_i Σ_k |T_i[k] − T_i[k−1]| / duration.
+- `energy` [J]: battery energy drawn over the manoeuvre (regeneration counts negative).
+- `fallback_fraction` [-]: fraction of controller steps whose allocation was not optimal.
+- `exit_speed` [m/s]: speed at the end of the manoeuvre; `max_lateral_offset` [m]:
+  max |y| (path deviation proxy for straight-line tests).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jax import Array
+
+from tvsjax._numerics import safe_norm
+
+STEADY_WINDOW = 2.0
+LINEAR_AY = 4.0
+RESPONSE_WINDOW = 0.2
+STOP_SPEED = 0.5
+G = 9.81
+
+KPI_NAMES = (
+    "yaw_rms",
+    "ay_peak",
+    "ay_steady",
+    "beta_peak",
+    "understeer_gradient",
+    "yaw_gain",
+    "responsiveness",
+    "time_to_75m",
+    "reached_75m",
+    "braking_distance",
+    "stopped",
+    "torque_chatter",
+    "energy",
+    "fallback_fraction",
+    "exit_speed",
+    "max_lateral_offset",
+)
+
+KPI_UNITS = {
+    "yaw_rms": "rad/s",
+    "ay_peak": "m/s^2",
+    "ay_steady": "m/s^2",
+    "beta_peak": "rad",
+    "understeer_gradient": "deg/g",
+    "yaw_gain": "1/s",
+    "responsiveness": "1/s",
+    "time_to_75m": "s",
+    "reached_75m": "-",
+    "braking_distance": "m",
+    "stopped": "-",
+    "torque_chatter": "N*m/s",
+    "energy": "J",
+    "fallback_fraction": "-",
+    "exit_speed": "m/s",
+    "max_lateral_offset": "m",
+}
+
+
+class Trace(eqx.Module):
+    """Time series of one run at the controller rate, each of shape (n,) or (n, 4).
+
+    Ground pose `x`, `y` [m], `psi` [rad]; body `vx`, `vy` [m/s], `r` [rad/s], `ax`, `ay`
+    [m/s²]; `distance` [m] travelled; `steer_wheel` [rad]; `delta` [rad] mean front road-wheel
+    angle; `r_ref`, `r_des` [rad/s]; per wheel `torque`, `lb`, `ub` [N·m], `fz`, `fx`, `fy`
+    [N], `alpha` [rad], `slip` [-], `utilisation` [-] (|F|/(μF_z) of the plant tire);
+    `power` [W] battery power, `energy` [J] cumulative; driver `pedal` [-], `brake_pressure`
+    [MPa], `target_speed` [m/s]; `alloc_status` (int) per step.
+    """
+
+    t: Array
+    x: Array
+    y: Array
+    psi: Array
+    vx: Array
+    vy: Array
+    r: Array
+    ax: Array
+    ay: Array
+    distance: Array
+    steer_wheel: Array
+    delta: Array
+    r_ref: Array
+    r_des: Array
+    torque: Array
+    lb: Array
+    ub: Array
+    fz: Array
+    fx: Array
+    fy: Array
+    alpha: Array
+    slip: Array
+    utilisation: Array
+    power: Array
+    energy: Array
+    pedal: Array
+    brake_pressure: Array
+    target_speed: Array
+    alloc_status: Array
+
+
+def _mean(x, w):
+    return jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def _slope(x, y, w):
+    """Weighted least-squares slope of y on x (0 if x has no spread in the window)."""
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    mx = jnp.sum(w * x) / n
+    my = jnp.sum(w * y) / n
+    sxx = jnp.sum(w * jnp.square(x - mx))
+    sxy = jnp.sum(w * (x - mx) * (y - my))
+    ok = sxx > 1e-12
+    return jnp.where(ok, sxy / jnp.where(ok, sxx, 1.0), 0.0)
+
+
+def _first_crossing(t, value, level, active):
+    """Interpolated first time at which `value` rises through `level` while `active`;
+    returns (time, found). `value` is assumed sampled at times `t`."""
+    above = (value >= level) & active
+    found = jnp.any(above)
+    k = jnp.argmax(above)  # first index at/above the level
+    km1 = jnp.maximum(k - 1, 0)
+    v0, v1 = value[km1], value[k]
+    dv = v1 - v0
+    frac = jnp.where(jnp.abs(dv) > 1e-9, (level - v0) / jnp.where(jnp.abs(dv) > 1e-9, dv, 1.0), 1.0)
+    frac = jnp.clip(jnp.where(k > 0, frac, 1.0), 0.0, 1.0)
+    return t[km1] + frac * (t[k] - t[km1]), found
+
+
+def compute(tr: Trace, duration: Array, t_event: Array, wheelbase: Array) -> dict[str, Array]:
+    """All KPIs of one run (scalars), keyed by `KPI_NAMES`."""
+    t = tr.t
+    in_run = (t <= duration + 1e-9).astype(t.dtype)
+    after = in_run * (t >= t_event).astype(t.dtype)
+    steady = in_run * (t >= duration - STEADY_WINDOW).astype(t.dtype)
+    speed = safe_norm(tr.vx, tr.vy)
+
+    err = tr.r - tr.r_ref
+    yaw_rms = jnp.sqrt(_mean(jnp.square(err), after) + 1e-12)
+    ay_peak = jnp.max(jnp.abs(tr.ay) * in_run)
+    ay_steady = _mean(tr.ay, steady)
+    beta = jnp.arctan2(tr.vy, jnp.maximum(jnp.abs(tr.vx), 0.5))
+    beta_peak = jnp.max(jnp.abs(beta) * in_run)
+
+    moving = (speed > 2.0).astype(t.dtype)
+    linear = after * moving * (jnp.abs(tr.ay) <= LINEAR_AY).astype(t.dtype)
+    kin = tr.delta - wheelbase * tr.r / jnp.maximum(speed, 2.0)
+    understeer = _slope(tr.ay / G, jnp.rad2deg(kin), linear)
+
+    sw = _mean(tr.steer_wheel, steady)
+    yaw_gain = jnp.where(
+        jnp.abs(sw) > 1e-4, _mean(tr.r, steady) / jnp.where(jnp.abs(sw) > 1e-4, sw, 1.0), 0.0
+    )
+    resp_w = after * (t <= t_event + RESPONSE_WINDOW + 1e-9).astype(t.dtype)
+    responsiveness = _slope(tr.delta, tr.r, resp_w)
+
+    t75, reached = _first_crossing(t, tr.distance, 75.0, in_run > 0)
+    time_to_75m = jnp.where(reached, t75, duration)
+
+    slow = -speed
+    t_stop, stopped = _first_crossing(t, slow, -STOP_SPEED, after > 0)
+    d_event = jnp.interp(t_event, t, tr.distance)
+    d_end = jnp.interp(jnp.minimum(duration, t[-1]), t, tr.distance)
+    d_stop = jnp.where(stopped, jnp.interp(t_stop, t, tr.distance), d_end)
+    braking_distance = d_stop - d_event
+
+    dtq = jnp.abs(jnp.diff(tr.torque, axis=0)) * in_run[1:, None]
+    torque_chatter = jnp.sum(dtq) / duration
+    energy = jnp.interp(jnp.minimum(duration, t[-1]), t, tr.energy)
+    nonopt = (tr.alloc_status != 0).astype(t.dtype)
+    fallback_fraction = _mean(nonopt, in_run)
+    exit_speed = jnp.interp(jnp.minimum(duration, t[-1]), t, speed)
+    max_lateral_offset = jnp.max(jnp.abs(tr.y) * in_run)
+    return dict(
+        yaw_rms=yaw_rms,
+        ay_peak=ay_peak,
+        ay_steady=ay_steady,
+        beta_peak=beta_peak,
+        understeer_gradient=understeer,
+        yaw_gain=yaw_gain,
+        responsiveness=responsiveness,
+        time_to_75m=time_to_75m,
+        reached_75m=reached.astype(t.dtype),
+        braking_distance=braking_distance,
+        stopped=stopped.astype(t.dtype),
+        torque_chatter=torque_chatter,
+        energy=energy,
+        fallback_fraction=fallback_fraction,
+        exit_speed=exit_speed,
+        max_lateral_offset=max_lateral_offset,
+    )
