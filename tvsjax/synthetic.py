@@ -326,7 +326,7 @@ def simulate_run(
         "TSTO": temp_c - 2.0 + nz(0.3),
         "AMBTMP": 24.0 + nz(0.1),
         "SR": sr + nz(0.002),
-        "SL": slip + nz(0.002),
+        "SL": slip + nz(0.001),
     }
     return ch
 
