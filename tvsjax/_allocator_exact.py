@@ -59,15 +59,33 @@ def _np_leaves(problems):
     return f
 
 
-def _qp(P, q, G, h, A, b, lb, ub, solver, opts):
+def _qp(P, q, G, h, A, b, lb, ub, solver, opts, tol=1e-7):
+    """One qpsolvers solve, verified: a returned point that violates the constraints by more
+    than `tol` (scaled units) counts as not found (DAQP's LP mode has been seen to report
+    success on an infeasible equality when every variable is fixed)."""
     import qpsolvers
 
     prob = qpsolvers.Problem(P, q, G, h, A, b, lb, ub)
+    o = dict(opts)
+    if solver == "highs":
+        o.setdefault("output_flag", False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sol = qpsolvers.solve_problem(prob, solver=solver, **opts)
-    ok = bool(sol.found) and sol.x is not None and np.all(np.isfinite(sol.x))
-    return ok, (np.asarray(sol.x, dtype=np.float64) if ok else None)
+        try:
+            sol = qpsolvers.solve_problem(prob, solver=solver, **o)
+        except Exception:  # a backend error is a failed solve, reported by status
+            return False, None
+    x = sol.x
+    ok = bool(sol.found) and x is not None and bool(np.all(np.isfinite(x)))
+    if not ok:
+        return False, None
+    x = np.asarray(x, dtype=np.float64)
+    viol = max(0.0, float(np.max(lb - x)), float(np.max(x - ub)))
+    if G is not None:
+        viol = max(viol, float(np.max(G @ x - h)))
+    if A is not None:
+        viol = max(viol, float(np.max(np.abs(A @ x - b))))
+    return viol <= tol, x
 
 
 def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):

@@ -453,6 +453,13 @@ def _stage_b(tref, c, a, p, eps, lb, ub, b, pw, nu_a):
     r1 = b - tfix @ a
     r2 = pw - tfix @ p
     dy, dp = _solve2(h11, h12, h22, r1, r2)
+    # One step of iterative refinement per active set: the residual of the assembled
+    # (unclipped) torques is O(1)-accurate, which matters when yaw and power rows are nearly
+    # parallel on the free motors (ill-conditioned 2×2).
+    tpat = tfix + F * (dy[:, None] * a + dp[:, None] * p) / eps
+    ey, ep = _solve2(h11, h12, h22, b - tpat @ a, pw - tpat @ p)
+    dy = dy + ey
+    dp = dp + ep
     dy = jnp.concatenate([jnp.zeros((1,), a.dtype), dy])
     dp = jnp.concatenate([jnp.zeros((1,), a.dtype), dp])
     t = jnp.clip(v0[None, :] + (dy[:, None] * a + dp[:, None] * p) / eps, lb, ub)
