@@ -71,32 +71,43 @@ speed: the lateral and yaw modes scale like $C/(mv)$ (≈ −1600 1/s at rest wi
 velocity, e.g. at the end of a split-μ stop) and the longitudinal body mode couples to the wheel
 through the same slip stiffness. An explicit scheme would need steps of ~10 µs.
 
-`step` therefore uses the **linearly implicit (Rosenbrock) Euler method** on the 7 velocity
-states $y = (v_x, v_y, r, \omega_{1..4})$:
+`step` therefore uses a **linearly implicit Rosenbrock method, ROS2** (Verwer, Spee, Blom,
+Hundsdorfer, SIAM J. Sci. Comput. 20, 1999; γ = 1 + 1/√2) on the 7 velocity states
+$y = (v_x, v_y, r, \omega_{1..4})$:
 
-$$(I - hJ)\,\Delta = h\,f(y_n),\qquad y_{n+1} = y_n + \Delta,$$
+$$(I - \gamma hJ)k_1 = f(y_n),\quad (I - \gamma hJ)k_2 = f(y_n + hk_1) - 2k_1,\quad
+y_{n+1} = y_n + \tfrac32hk_1 + \tfrac12hk_2,$$
 
-with the exact Jacobian $J = \partial f/\partial y$ of the tire, brake, rolling-resistance, drag
-and Coriolis terms at fixed loads and motor torques. $J$ is built from 4 forward-mode JVPs
+with $J = \partial f/\partial y$ the Jacobian of the tire, brake, rolling-resistance, drag and
+Coriolis terms at fixed loads and motor torques. $J$ is built from 4 forward-mode JVPs
 (`jax.linearize`) of the per-wheel force function, with tangents $\partial/\partial v_x$,
 $\partial/\partial v_y$, $\partial/\partial r$ and $\partial/\partial\omega_i$ (each wheel's
 forces depend only on its own ω, so one tangent gives all four diagonal entries), assembled into
-7×7 and solved with one LU. The method is L-stable for the stiff, decaying modes, exact for
-linear systems to first order, and costs one force evaluation plus four tangents per substep.
-Guard: a positive wheel diagonal (tire past its peak, $\partial F_x/\partial S < 0$, a spinning
-wheel) is clipped to 0 in $J$ — that part is integrated explicitly — so $I - hJ$ never becomes
-singular. Positions and heading use the trapezoidal rule on the velocities.
+7×7 and factorised once (LU) for both stages. Why: no explicit method is usable (above); the
+linearly implicit schemes need no Newton iteration (fixed cost, differentiable, vmap-friendly);
+ROS2 is L-stable and second order for *any* matrix J (a W-method), so the guard below does not
+cost accuracy. Per substep: 2 force evaluations + 4 tangents + one 7×7 LU. `integrator="euler"`
+selects the first-order linearly implicit Euler method ($(I - hJ)\Delta = hf$), ~20 % cheaper
+and less accurate (kept for comparison). Guard: a positive wheel diagonal (tire past its peak,
+$\partial F_x/\partial S < 0$, a spinning wheel) is removed from $J$ (that part is then
+explicit) so $I - \gamma hJ$ never becomes singular. Positions and heading use the trapezoidal
+rule on the velocities. The loads, lagged by one substep, and the piecewise motor limits make
+the overall convergence first order in h with a small constant.
 
 Each call of `step(params, state, inputs, dt)` holds the inputs constant (zero-order hold, the
 controller period, TVS_SPEC 1: 15 ms) and takes `params.n_substeps` equal substeps (default 6,
-h = 2.5 ms at dt = 15 ms). Measured convergence (tests/test_dynamics.py): halving h changes the
-launch and steady-turn KPIs by far less than 1 % (see the module's tests and the report).
+h = 2.5 ms at dt = 15 ms). Measured in float64 (tests/test_dynamics.py and the report):
+halving h to 1.25 ms changes launch KPIs (speed and distance after 4 s) by < 0.01 %, a steady
+turn's yaw rate and lateral acceleration by < 0.01 %, and the peak yaw rate and peak sideslip
+velocity of a near-limit 60° step steer at 20 m/s by 0.05 % and 0.2 % (linearly implicit Euler:
+0.3 % and 0.85 %). Stable (no NaN, no oscillation) at h = 7.5 ms on the test manoeuvres; not at
+h = 15 ms (one substep) for a car spinning at walking speed.
 
 **Energy bookkeeping.** Every loss power is evaluated with the forces the integrator actually
-applied ($F_n + \partial F\cdot\Delta$, the linearised force at the end of the substep) and the
-substep-average velocities, so $E_{batt} = \Delta E_{kin} + E_{slip} + E_{aero} + E_{rr} +
-E_{brake} + E_{gb} + E_{motor}$ holds up to the second-order work of the linearised Coriolis
-terms (tested to 0.1 %).
+applied in the substep ($\Delta/h = \tfrac12[f(y_n) + \gamma hJk_1] + \tfrac12[f(y^*) +
+\gamma hJk_2]$, i.e. the mean of the two linearised stage forces) and the substep-average
+velocities, so $E_{batt} = \Delta E_{kin} + E_{slip} + E_{aero} + E_{rr} + E_{brake} + E_{gb} +
+E_{motor}$ holds up to the second-order work of the discretised Coriolis terms (tested).
 """
 
 from __future__ import annotations
@@ -149,6 +160,10 @@ def motor_rpm_torque_limit(omega_m: ArrayLike) -> Array:
     i_max = jnp.minimum(I_MAX, root)
     return jnp.maximum((_A_T * i_max * i_max + _B_T * i_max + _C_T) / 100.0, 0.0)
 
+
+INTEGRATORS = ("ros2", "euler")
+"""Substep schemes: linearly implicit ROS2 (default, 2nd order) and linearly implicit Euler."""
+_ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 
 # --- parameters -------------------------------------------------------------------------------
 
@@ -246,6 +261,7 @@ class PlantParams(eqx.Module):
     tire: TireParams
     steering: SteeringParams
     n_substeps: int = eqx.field(static=True)
+    integrator: str = eqx.field(static=True)
 
     def __init__(
         self,
@@ -278,6 +294,7 @@ class PlantParams(eqx.Module):
         tire: TireParams | None = None,
         steering: SteeringParams | None = None,
         n_substeps: int = 6,
+        integrator: str = "ros2",
     ):
         loc = locals()
         for name in _SCALARS:
@@ -288,10 +305,15 @@ class PlantParams(eqx.Module):
         self.tire = TireParams.per22() if tire is None else tire
         self.steering = SteeringParams.per22() if steering is None else steering
         self.n_substeps = int(n_substeps)
+        self.integrator = str(integrator)
 
     def __check_init__(self):
         if self.n_substeps < 1:
             raise UserError(f"PlantParams.n_substeps must be >= 1, got {self.n_substeps}")
+        if self.integrator not in INTEGRATORS:
+            raise UserError(
+                f"PlantParams.integrator must be one of {INTEGRATORS}, got {self.integrator!r}"
+            )
 
     @classmethod
     def per22(cls, **overrides) -> PlantParams:
@@ -453,8 +475,8 @@ class PlantInput(eqx.Module):
 class PlantOutput(eqx.Module):
     """What `step` reports besides the state.
 
-    Per wheel (4,), at the end of the step (the forces the integrator applied in its last
-    substep, linearised to the end state; loads as used in that substep):
+    Per wheel (4,), from the last substep of the step (the forces the integrator applied in
+    it, module docstring; the loads it used; slip angle and ratio at the end state):
 
     - `fz` [N] normal load; `alpha` [rad] slip angle; `slip` [-] SAE slip ratio;
     - `fx`, `fy` [N] tire forces in wheel axes; `steer` [rad] wheel steer angle;
@@ -598,7 +620,7 @@ def _rates(params, y, w: _Wheel, t_wheel, drag):
     ay = jnp.sum(w.fyb) / params.mass
     yaw_acc = jnp.sum(px * w.fyb - py * w.fxb) / params.izz
     om_dot = (t_wheel - w.t_brake - w.t_rr - params.r_eff * w.fx) / params.j_wheel
-    return jnp.concatenate([jnp.stack([ax + r * vy, ay - r * vx, yaw_acc]), om_dot]), ax, ay
+    return jnp.concatenate([jnp.stack([ax + r * vy, ay - r * vx, yaw_acc]), om_dot])
 
 
 def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, h):
@@ -620,25 +642,39 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
     # forces and their partial derivatives (4 tangents: vx, vy, r, own ω)
     ones4 = jnp.ones(4, dtype=y0.dtype)
 
-    def forces(vx4, vy4, r4, om):
+    def forces(y):
+        return _wheel_forces(
+            p, fz, steer, inputs.brake, y[0] * ones4, y[1] * ones4, y[2] * ones4, y[3:]
+        )[0]
+
+    def forces4(vx4, vy4, r4, om):
         return _wheel_forces(p, fz, steer, inputs.brake, vx4, vy4, r4, om)[0]
 
     primals = (state.vx * ones4, state.vy * ones4, state.r * ones4, state.omega)
-    w, lin = jax.linearize(forces, *primals)
+    w0, lin = jax.linearize(forces4, *primals)
     eye = jnp.eye(4, dtype=y0.dtype)
     tangents = tuple(eye[:, j : j + 1] * ones4 for j in range(4))
     dw = jax.vmap(lin)(*tangents)  # each field (4 directions, 4 wheels)
 
-    drag, ddrag = _drag(p, state.vx)
-    f, _, _ = _rates(p, y0, w, t_wheel, drag)
+    # guard: a wheel whose own-spin derivative is positive (tire past its peak) gets a modified
+    # dF_x/dω that makes it 0, so I − γhJ stays regular (W-method: the order is kept)
+    m, izz, jw = p.mass, p.izz, p.j_wheel
+    d_own = -(dw.t_brake[3] + dw.t_rr[3] + p.r_eff * dw.fx[3]) / jw
+    e = jnp.maximum(d_own, 0.0) * jw / p.r_eff
+    cs, sn = jnp.cos(steer), jnp.sin(steer)
+    dw = eqx.tree_at(
+        lambda d: (d.fx, d.fxb, d.fyb),
+        dw,
+        (dw.fx.at[3].add(e), dw.fxb.at[3].add(e * cs), dw.fyb.at[3].add(e * sn)),
+    )
 
     # Jacobian, 7x7: columns vx, vy, r from the first three directions, ω_i from the fourth
-    m, izz, jw = p.mass, p.izz, p.j_wheel
     d_ax = jnp.sum(dw.fxb, axis=1) / m  # (4 dirs,)
     d_ay = jnp.sum(dw.fyb, axis=1) / m
     d_yaw = jnp.sum(px * dw.fyb - py * dw.fxb, axis=1) / izz
     d_om = -(dw.t_brake + dw.t_rr + p.r_eff * dw.fx) / jw  # (4 dirs, 4 wheels)
     vx, vy, r = state.vx, state.vy, state.r
+    drag0, ddrag = _drag(p, vx)
     zero = jnp.zeros((), dtype=y0.dtype)
     body_body = jnp.stack(
         [
@@ -648,16 +684,34 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
         ]
     )
     body_wheel = jnp.stack([dw.fxb[3] / m, dw.fyb[3] / m, (px * dw.fyb[3] - py * dw.fxb[3]) / izz])
-    wheel_body = d_om[:3].T  # (4 wheels, 3)
-    wheel_diag = jnp.minimum(d_om[3], 0.0)  # guard: spinning-up part integrated explicitly
-    jac = jnp.block([[body_body, body_wheel], [wheel_body, jnp.diag(wheel_diag)]])
-    delta = jnp.linalg.solve(jnp.eye(7, dtype=y0.dtype) - h * jac, h * f)
-    y1 = y0 + delta
+    jac = jnp.block([[body_body, body_wheel], [d_om[:3].T, jnp.diag(d_om[3])]])
 
-    # linearised per-wheel quantities at the end of the substep (what the integrator applied)
-    dvars = jnp.concatenate([jnp.broadcast_to(delta[:3, None], (3, 4)), delta[None, 3:]])
-    w1 = jax.tree_util.tree_map(lambda q, dq: q + jnp.sum(dq * dvars, axis=0), w, dw)
-    drag1 = drag + ddrag * delta[0]
+    def lin_w(w, z):
+        """w + dW·z for a 7-vector z (per wheel: z[0:3] body, z[3+i] own spin)."""
+        zw = jnp.concatenate([jnp.broadcast_to(z[:3, None], (3, 4)), z[None, 3:]])
+        return jax.tree_util.tree_map(lambda q, dq: q + jnp.sum(dq * zw, axis=0), w, dw)
+
+    f0 = _rates(p, y0, w0, t_wheel, drag0)
+    eye7 = jnp.eye(7, dtype=y0.dtype)
+    if p.integrator == "euler":
+        k1 = jnp.linalg.solve(eye7 - h * jac, f0)
+        delta = h * k1
+        w1 = lin_w(w0, delta)
+        drag1 = drag0 + ddrag * delta[0]
+    else:  # ROS2 (Verwer et al. 1999), gamma = 1 + 1/sqrt(2)
+        gh = _ROS2_GAMMA * h
+        lu = jax.scipy.linalg.lu_factor(eye7 - gh * jac)
+        k1 = jax.scipy.linalg.lu_solve(lu, f0)
+        y_star = y0 + h * k1
+        w_star = forces(y_star)
+        drag_star, _ = _drag(p, y_star[0])
+        k2 = jax.scipy.linalg.lu_solve(lu, _rates(p, y_star, w_star, t_wheel, drag_star) - 2 * k1)
+        delta = h * (1.5 * k1 + 0.5 * k2)
+        # applied (substep-mean) forces: Δ/h = ½[f(y0) + γhJk1] + ½[f(y*) + γhJk2]
+        wa, wb = lin_w(w0, gh * k1), lin_w(w_star, gh * k2)
+        w1 = jax.tree_util.tree_map(lambda a, b: 0.5 * (a + b), wa, wb)
+        drag1 = 0.5 * (drag0 + drag_star + ddrag * gh * (k1[0] + k2[0]))
+    y1 = y0 + delta
     ax1 = (jnp.sum(w1.fxb) - drag1) / m
     ay1 = jnp.sum(w1.fyb) / m
     yaw_acc1 = jnp.sum(px * w1.fyb - py * w1.fxb) / izz
@@ -717,8 +771,8 @@ def step(
 ) -> tuple[PlantState, PlantOutput]:
     """Advance one vehicle by `dt` [s] with the inputs held constant (zero-order hold).
 
-    Takes `params.n_substeps` linearly implicit Euler substeps of dt/n_substeps (module
-    docstring: scheme and why). Pure; no Python control flow on traced values; safe under
+    Takes `params.n_substeps` linearly implicit (ROS2 by default) substeps of dt/n_substeps
+    (module docstring: scheme and why). Pure; no Python control flow on traced values; safe under
     `jit`, `vmap` (over states, inputs and parameter leaves) and `grad`. The controller period
     is 15 ms (TVS_SPEC 1); the default 6 substeps then give h = 2.5 ms.
 
