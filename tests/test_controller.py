@@ -12,27 +12,9 @@ import pytest
 from scipy.interpolate import PchipInterpolator
 
 from tvsjax import controller as ctl
+from tvsjax.dynamics import motor_rpm_torque_limit
 
 CP = ctl.ControllerParams.per22
-
-
-def rpm_to_rad(n):
-    return n * 2 * math.pi / 60
-
-
-@pytest.mark.parametrize(
-    "rpm, torque",
-    [(3000, 25.9), (6999, 25.9), (8000, 17.4), (9000, 9.2), (10000, 1.9), (10452, 0.0)],
-)
-def test_motor_rpm_limit_spec_values(x64, rpm, torque):
-    # TVS_SPEC 7: T_RPM is 25.9 N·m below 7000 rpm, 17.4 at 8000, 9.2 at 9000, 1.9 at 10000
-    # and 0 at 10452 rpm.
-    assert float(ctl.motor_rpm_torque_limit(rpm_to_rad(rpm))) == pytest.approx(torque, abs=0.06)
-
-
-def test_motor_rpm_limit_gradient_finite(x64):
-    g = jax.vmap(jax.grad(ctl.motor_rpm_torque_limit))(rpm_to_rad(jnp.linspace(0, 12000, 301)))
-    assert np.all(np.isfinite(np.asarray(g)))
 
 
 def test_yaw_reference_formula_and_limit(x64):
@@ -91,7 +73,7 @@ def test_torque_bounds_rules(x64):
     # wheel 1: slip limit 300/29
     assert ub[1] == pytest.approx(300 / 29) and lb[1] == pytest.approx(-300 / 29)
     # wheel 2: power limit 15000·0.85/1000 = 12.75; rpm 9549 gives about 5.2 N·m < 12.75
-    assert ub[2] == pytest.approx(float(ctl.motor_rpm_torque_limit(1000.0)))
+    assert ub[2] == pytest.approx(float(motor_rpm_torque_limit(1000.0)))
     assert lb[2] == pytest.approx(-12.75)
     # wheel 3: below 85 rad/s no negative torque: lb := 0.001
     assert lb[3] == pytest.approx(0.001)

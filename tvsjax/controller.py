@@ -34,7 +34,6 @@ N·m at the motor shaft, positive driving.
 from __future__ import annotations
 
 import enum
-import math
 
 import equinox as eqx
 import interpax
@@ -46,6 +45,7 @@ from tvsjax import allocator as _alloc
 from tvsjax import steering as _steering
 from tvsjax import tire as _tire
 from tvsjax._numerics import safe_norm
+from tvsjax.dynamics import motor_rpm_torque_limit
 from tvsjax.kinematics import Geometry, wheel_slip
 from tvsjax.steering import SteeringParams
 from tvsjax.tire import TireParams
@@ -270,23 +270,6 @@ def moment_arms(cp: ControllerParams, theta_l: ArrayLike, theta_r: ArrayLike):
     x = jnp.stack([g.sf * cl + g.lf * sl, -g.sf * cr + g.lf * sr, g.sr, -g.sr])
     y = jnp.stack([g.lf * cl - g.sf * sl, g.lf * cr + g.sf * sr, -g.lr, -g.lr])
     return x, y
-
-
-def motor_rpm_torque_limit(omega_m: ArrayLike) -> Array:
-    """Motor torque available at speed ω_m [rad/s] from the current limit (TVS_SPEC 7) [N·m].
-
-    I_max = 70 A below 7000 rpm, else the root of the voltage fit; T = (a_t I² + b_t I + c_t)/100
-    floored at 0 (the fit is in N·cm). 25.9 N·m below 7000 rpm, 17.4 at 8000, 0 at 10452 rpm.
-    """
-    a_v, b_v = 0.2667, -66.353
-    a_t, b_t, c_t = -0.0987, 45.799, -129.65
-    n = jnp.abs(omega_m) * 60.0 / (2.0 * math.pi)
-    disc = b_v**2 - 4.0 * a_v * (10452.0 - n)
-    disc_safe = jnp.where(disc > 0, disc, 1.0)
-    i_root = jnp.where(disc > 0, (-b_v - jnp.sqrt(disc_safe)) / (2.0 * a_v), 0.0)
-    i_root = jnp.maximum(i_root, 0.0)
-    i_max = jnp.where(n < 7000.0, 70.0, i_root)
-    return jnp.maximum((a_t * i_max**2 + b_t * i_max + c_t) / 100.0, 0.0)
 
 
 def torque_bounds(

@@ -1,0 +1,174 @@
+"""Closed-loop simulation: physics invariants, batching, failure isolation, gradients.
+
+Each compiled configuration is expensive (~20 s on 2 cores), so the runs are batched into a
+few module-level fixtures and several tests read the same results.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tvsjax import manoeuvres as man
+from tvsjax import params
+from tvsjax import simulate as sim
+from tvsjax.controller import Allocation
+
+DUR = 2.5
+
+
+def _np(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def _manoeuvres():
+    return [
+        man.acceleration(duration=DUR),
+        man.step_steer(12.0, steer_deg=40.0, t_step=0.5, duration=DUR),
+        man.step_steer(12.0, steer_deg=-40.0, t_step=0.5, duration=DUR),
+        man.braking(15.0, t_brake=0.5, duration=DUR),
+    ]
+
+
+@pytest.fixture(scope="module")
+def batch64():
+    """float64 batch of 4 manoeuvres, TV controller, plus the same batch with one broken
+    scenario (NaN mass) in place of the left step steer."""
+    with jax.enable_x64(True):
+        scs = [sim.Scenario.default(m) for m in _manoeuvres()]
+        cfg = sim.SimConfig(duration=DUR)
+        good = sim.simulate_batch(sim.stack_scenarios(scs), cfg)
+        broken = list(scs)
+        broken[2] = eqx.tree_at(lambda s: s.plant.mass, scs[2], jnp.asarray(jnp.nan))
+        bad = sim.simulate_batch(sim.stack_scenarios(broken), cfg)
+        return _np(good), _np(bad)
+
+
+def _lane(res, i):
+    return jax.tree.map(lambda a: a[i], res)
+
+
+def test_straight_acceleration_has_no_yaw(batch64):
+    # float64, so the only asymmetry left is round-off in sums over the four wheels
+    res = _lane(batch64[0], 0)
+    tr = res.trace
+    assert np.max(np.abs(tr.r)) < 1e-10
+    assert np.max(np.abs(tr.y)) < 1e-9
+    assert np.max(np.abs(tr.vy)) < 1e-10
+    np.testing.assert_allclose(tr.torque[:, 0], tr.torque[:, 1], atol=1e-9)
+    np.testing.assert_allclose(tr.torque[:, 2], tr.torque[:, 3], atol=1e-9)
+    assert tr.vx[-1] > 10.0  # it does accelerate
+    assert int(res.status) == 0
+
+
+def _assert_mirrored(a, b):
+    assert np.max(a.r) > 0.3  # it really turns right
+    np.testing.assert_allclose(b.r, -a.r, atol=1e-6)
+    np.testing.assert_allclose(b.y, -a.y, atol=1e-5)
+    np.testing.assert_allclose(b.vx, a.vx, atol=1e-6)
+    np.testing.assert_allclose(b.torque[:, [1, 0, 3, 2]], a.torque, atol=1e-4)
+
+
+def test_mirror_symmetry_tv(batch64):
+    good = batch64[0]
+    _assert_mirrored(_lane(good, 1).trace, _lane(good, 2).trace)
+
+
+def test_mirror_symmetry_no_tv():
+    with jax.enable_x64(True):
+        scs = [sim.Scenario.default(m) for m in _manoeuvres()[1:3]]
+        cfg = sim.SimConfig(duration=DUR, allocation=Allocation.EQUAL)
+        res = _np(sim.simulate_batch(sim.stack_scenarios(scs), cfg))
+    _assert_mirrored(_lane(res, 1 - 1).trace, _lane(res, 1).trace)
+
+
+def test_failure_is_isolated_to_its_scenario(batch64):
+    good, bad = batch64
+    assert bad.status[2] & sim.Status.NUMERICAL
+    for i in (0, 1, 3):
+        assert good.status[i] & sim.Status.NUMERICAL == 0
+        np.testing.assert_array_equal(bad.trace.r[i], good.trace.r[i])
+        np.testing.assert_array_equal(bad.trace.torque[i], good.trace.torque[i])
+    # the broken run is frozen at its last finite state; its KPIs stay finite
+    assert np.all(np.isfinite(bad.trace.vx[2]))
+    for k, v in bad.kpis.items():
+        assert np.all(np.isfinite(v)), k
+
+
+def test_braking_stops_and_reports_distance(batch64):
+    res = _lane(batch64[0], 3)
+    assert res.kpis["stopped"] == 1.0
+    # distance from brake onset to < 0.5 m/s equals the integral of speed over that window
+    tr = res.trace
+    speed = np.hypot(tr.vx, tr.vy)
+    i0 = np.searchsorted(tr.t, 0.5)
+    i1 = np.argmax((speed < 0.5) & (tr.t > 0.5))
+    assert res.kpis["braking_distance"] == pytest.approx(tr.distance[i1] - tr.distance[i0], abs=0.3)
+
+
+def test_decimate_keeps_every_kth_step(batch64):
+    tr = _lane(batch64[0], 1).trace
+    dec = sim.decimate(tr, 4)
+    assert dec.t.shape[0] == tr.t.shape[0] // 4
+    np.testing.assert_array_equal(dec.r, tr.r[3::4])
+
+
+def test_delay_and_exact_allocator_paths():
+    m = man.step_steer(10.0, 30.0, t_step=0.3, duration=1.0)
+    sc = sim.Scenario.default(m)
+    run = lambda **kw: _np(
+        jax.jit(lambda s: sim.simulate(s, sim.SimConfig(duration=1.0, **kw)))(sc)
+    )
+    base = run()
+    late = run(delay=0.022)  # TVS_SPEC 1: PER's sensor-to-motor delay
+    assert np.all(np.isfinite(late.trace.r))
+    assert 0 < np.max(np.abs(late.trace.r - base.trace.r)) < 0.1
+    exact = run(allocation=Allocation.EXACT)
+    # both allocators solve the same problem; the regularised QP (weight 0.01) stays close
+    assert np.max(np.abs(exact.trace.r - base.trace.r)) < 0.05
+
+
+NAMES = [
+    "controller.p_gain",
+    "controller.i_gain",
+    "controller.yaw_rmax[3]",
+    "controller.tire.lambda_muy",
+    "plant.mass",
+    "plant.tire.lambda_mux",
+]
+
+
+def _grad_check(duration, names):
+    """Gradient of yaw-rate RMS w.r.t. named parameters vs central differences (float64)."""
+    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=duration)
+    sc = sim.Scenario.default(m)
+    cfg = sim.SimConfig(duration=duration)
+
+    def loss(theta):
+        s = sc
+        for i, name in enumerate(names):
+            s = params.set(s, name, theta[i])
+        return sim.simulate(s, cfg).kpis["yaw_rms"]
+
+    th = jnp.asarray([float(params.get(sc, n)) for n in names])
+    g = jax.jit(jax.grad(loss))(th)
+    f = jax.jit(loss)
+    for i in range(len(names)):
+        h = 1e-5 * max(1.0, abs(float(th[i])))
+        e = jnp.zeros(len(names)).at[i].set(h)
+        fd = (f(th + e) - f(th - e)) / (2 * h)
+        assert np.isfinite(float(g[i]))
+        assert float(g[i]) == pytest.approx(float(fd), rel=2e-3, abs=1e-9), names[i]
+
+
+def test_gradients_match_finite_differences_short(x64):
+    _grad_check(1.0, NAMES)
+
+
+@pytest.mark.slow
+def test_gradients_match_finite_differences_2000_plant_steps(x64):
+    # 5 s = 334 controller periods × 6 plant substeps = 2004 plant steps
+    _grad_check(5.0, NAMES)

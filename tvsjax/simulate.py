@@ -1,0 +1,309 @@
+"""Closed-loop simulation: driver -> controller -> (delay) -> plant, batched and differentiable.
+
+One scenario is a `Scenario` pytree (plant, controller, driver, manoeuvre, noise seed). The
+loop for ONE scenario is a `lax.scan` over controller periods (15 ms); inside each period the
+plant (`dynamics.step`, `PlantParams.n_substeps` implicit substeps) runs with the controller's
+torque command held (zero-order hold). With a sensor-to-motor delay `SimConfig.delay` = n·f + δ
+(PER's simulations: 22 ms; 0 by default), the command of period k − n − 1 acts for the first δ
+of period k and that of period k − n for the rest: two plant calls per period, exact for any
+delay, and one call when δ = 0. `simulate_batch` vmaps it over a leading scenario axis and jits
+the whole thing, so N scenarios are one compiled call.
+
+Reverse-mode memory: each controller period is wrapped in `jax.checkpoint`, so the backward
+pass stores only the loop carry per period (tens of floats per scenario) and recomputes the
+plant substeps, instead of storing every intermediate of every substep.
+
+Robustness: a failure in one scenario never spoils the others. If a period produces a non-
+finite plant state, that scenario's state is frozen at its last finite value and its status
+gets `NUMERICAL`; spin-outs (|β| > `SPIN_BETA` or |r| > `SPIN_YAW`) are flagged, not stopped.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from tvsjax import controller as _ctl
+from tvsjax import driver as _drv
+from tvsjax import dynamics as _dyn
+from tvsjax import kpis as _kpis
+from tvsjax import tire as _tire
+from tvsjax._numerics import safe_norm
+from tvsjax.allocator import AllocatorConfig, AllocStatus
+from tvsjax.controller import Allocation, ControllerParams
+from tvsjax.driver import DriverParams
+from tvsjax.dynamics import PlantParams
+from tvsjax.manoeuvres import Manoeuvre
+
+SPIN_BETA = 0.5
+"""Body sideslip [rad] beyond which a run is flagged as spun out."""
+SPIN_YAW = 4.0
+"""Yaw rate [rad/s] beyond which a run is flagged as spun out."""
+
+
+class Status(enum.IntFlag):
+    """Per-scenario result flags (combined with `|`)."""
+
+    OK = 0
+    FALLBACK = 1  # some allocation steps were not optimal (yaw or power relaxed, bounds)
+    INFEASIBLE = 2  # some allocation steps failed even after relaxation
+    SPUN_OUT = 4  # |β| or |r| beyond the spin thresholds at some time
+    NUMERICAL = 8  # a non-finite state appeared; the run was frozen at the last finite one
+
+
+class Scenario(eqx.Module):
+    """Everything that varies between runs of one batch (all array leaves)."""
+
+    plant: PlantParams
+    controller: ControllerParams
+    driver: DriverParams
+    manoeuvre: Manoeuvre
+    seed: Array  # uint32 seed for the sensor noise
+
+    @classmethod
+    def default(cls, manoeuvre: Manoeuvre, seed: int = 0) -> Scenario:
+        """The PER22 car and controller on `manoeuvre`."""
+        return cls(
+            plant=PlantParams.per22(),
+            controller=ControllerParams.per22(),
+            driver=DriverParams.default(),
+            manoeuvre=manoeuvre,
+            seed=jnp.asarray(seed, dtype=jnp.uint32),
+        )
+
+
+class SimConfig(eqx.Module):
+    """Static settings of a simulation (the same for every scenario of a batch).
+
+    - `duration` [s]: simulated time (scan length); shorter manoeuvres are masked in KPIs.
+    - `allocation`: `Allocation.DIFFERENTIABLE` (default), `EXACT` (qpsolvers, validation) or
+      `EQUAL` (no torque vectoring baseline).
+    - `delay` [s]: sensor-to-motor delay (0 = none; PER's simulations used 0.022).
+    - `noise`: standard deviations of additive sensor noise on (speed [m/s], yaw rate [rad/s],
+      wheel speed [rad/s], acceleration [m/s²]); all 0 = perfect sensing.
+    - `decimate`: keep every k-th controller step in the returned trace.
+    - `checkpoint`: rematerialise each period in reverse mode (bounded memory).
+    - `allocator`: the differentiable allocator's settings (its weights are array leaves).
+    """
+
+    duration: float = eqx.field(static=True, default=10.0)
+    allocation: Allocation = eqx.field(static=True, default=Allocation.DIFFERENTIABLE)
+    delay: float = eqx.field(static=True, default=0.0)
+    noise: tuple[float, float, float, float] = eqx.field(static=True, default=(0.0, 0.0, 0.0, 0.0))
+    decimate: int = eqx.field(static=True, default=1)
+    checkpoint: bool = eqx.field(static=True, default=True)
+    allocator: AllocatorConfig = AllocatorConfig()
+
+    def __check_init__(self):
+        if not (self.duration > 0 and math.isfinite(self.duration)):
+            raise ValueError(f"SimConfig.duration must be > 0 s, got {self.duration}")
+        if self.delay < 0:
+            raise ValueError(f"SimConfig.delay must be >= 0 s, got {self.delay}")
+        if self.decimate < 1:
+            raise ValueError(f"SimConfig.decimate must be >= 1, got {self.decimate}")
+        if len(self.noise) != 4 or any(s < 0 for s in self.noise):
+            raise ValueError(f"SimConfig.noise must be 4 standard deviations >= 0: {self.noise}")
+
+
+class SimResult(eqx.Module):
+    """Result of one scenario (leading batch axis from `simulate_batch`)."""
+
+    trace: _kpis.Trace
+    kpis: dict[str, Array]
+    status: Array  # int32 `Status` flags
+    final_plant: _dyn.PlantState
+
+
+class _Carry(eqx.Module):
+    plant: _dyn.PlantState
+    ctrl: _ctl.ControllerState
+    drv: _drv.DriverState
+    cmd_hist: Array  # (n_hist, 4) last torque commands, newest first
+    distance: Array
+    flags: Array
+
+
+def _finite_tree(tree) -> Array:
+    leaves = [
+        jnp.all(jnp.isfinite(x))
+        for x in jax.tree.leaves(tree)
+        if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+    ]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _n_steps(config: SimConfig, period: float) -> int:
+    return max(1, int(round(config.duration / period)))
+
+
+def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
+    """Simulate ONE scenario (pure; vmap or use `simulate_batch` for many)."""
+    if config is None:
+        config = SimConfig()
+    cp = scenario.controller
+    man = scenario.manoeuvre
+    # the manoeuvre's per-wheel friction multiplies the plant's road friction (split-μ)
+    pp = eqx.tree_at(lambda p: p.mu_road, scenario.plant, scenario.plant.mu_road * man.mu_road)
+    period = cp.period
+    n_steps = _n_steps(config, period)
+    n_lag = int(math.floor(config.delay / period + 1e-9))
+    rem = config.delay - n_lag * period
+    split = rem > 1e-9 * period
+    n_hist = n_lag + 2
+    key = jax.random.key(scenario.seed)
+    noise_std = jnp.asarray(config.noise, dtype=float)
+    use_noise = any(s > 0 for s in config.noise)
+
+    plant0 = _dyn.PlantState.initial(man.v0, params=pp)
+    carry0 = _Carry(
+        plant=plant0,
+        ctrl=_ctl.ControllerState.initial(),
+        drv=_drv.DriverState.initial(),
+        cmd_hist=jnp.zeros((n_hist, 4)),
+        distance=jnp.zeros(()),
+        flags=jnp.zeros((), dtype=jnp.int32),
+    )
+
+    def period_step(carry: _Carry, k):
+        t = k * period
+        ps = carry.plant
+        speed = safe_norm(ps.vx, ps.vy)
+        drv_state, cmd = _drv.step(
+            scenario.driver, carry.drv, man, t, ps.x, ps.y, ps.psi, speed, period
+        )
+        meas = _ctl.Measurement(
+            vx=ps.vx,
+            vy=ps.vy,
+            r=ps.r,
+            omega=ps.omega,
+            ax=ps.ax,
+            ay=ps.ay,
+            steer_wheel=cmd.steer_wheel,
+        )
+        if use_noise:
+            kk = jax.random.fold_in(key, k)
+            z = jax.random.normal(kk, (9,), dtype=noise_std.dtype)
+            meas = _ctl.Measurement(
+                vx=meas.vx + noise_std[0] * z[0],
+                vy=meas.vy + noise_std[0] * z[1],
+                r=meas.r + noise_std[1] * z[2],
+                omega=meas.omega + noise_std[2] * z[3:7],
+                ax=meas.ax + noise_std[3] * z[7],
+                ay=meas.ay + noise_std[3] * z[8],
+                steer_wheel=meas.steer_wheel,
+            )
+        ctrl_state, cout = _ctl.step(
+            cp,
+            carry.ctrl,
+            meas,
+            cmd.pedal,
+            cmd.brake_pressure,
+            allocation=config.allocation,
+            allocator_config=config.allocator,
+        )
+        hist = jnp.concatenate([cout.torque[None], carry.cmd_hist[:-1]], axis=0)
+
+        def plant(st, torque, dt):
+            inp = _dyn.PlantInput(steer=cmd.steer_wheel, torque=torque, brake=cmd.brake_pressure)
+            return _dyn.step(pp, st, inp, dt)
+
+        if split:
+            ps_mid, _ = plant(ps, hist[n_lag + 1], rem)
+            ps_new, pout = plant(ps_mid, hist[n_lag], period - rem)
+        else:
+            ps_new, pout = plant(ps, hist[n_lag], period)
+        ok = _finite_tree(ps_new)
+        ps_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), ps_new, ps)
+
+        speed_new = safe_norm(ps_new.vx, ps_new.vy)
+        distance = carry.distance + 0.5 * (speed + speed_new) * period
+        beta = jnp.arctan2(ps_new.vy, jnp.maximum(jnp.abs(ps_new.vx), 0.5))
+        spun = (jnp.abs(beta) > SPIN_BETA) | (jnp.abs(ps_new.r) > SPIN_YAW)
+        st = cout.status
+        flags = carry.flags
+        flags = flags | jnp.where(st != 0, int(Status.FALLBACK), 0)
+        flags = flags | jnp.where((st & int(AllocStatus.FAILED)) != 0, int(Status.INFEASIBLE), 0)
+        flags = flags | jnp.where(spun, int(Status.SPUN_OUT), 0)
+        flags = flags | jnp.where(ok, 0, int(Status.NUMERICAL))
+
+        mu_x = _tire.mux(pp.tire, pout.fz) * pp.mu_road
+        mu_y = _tire.muy(pp.tire, pout.fz) * pp.mu_road
+        cap_x = jnp.maximum(mu_x * pout.fz, 1.0)
+        cap_y = jnp.maximum(mu_y * pout.fz, 1.0)
+        util = safe_norm(pout.fx / cap_x, pout.fy / cap_y)
+        theta = _ctl._steering.tire_angles(pp.steering, cmd.steer_wheel)
+        rec = _kpis.Trace(
+            t=t + period,
+            x=ps_new.x,
+            y=ps_new.y,
+            psi=ps_new.psi,
+            vx=ps_new.vx,
+            vy=ps_new.vy,
+            r=ps_new.r,
+            ax=ps_new.ax,
+            ay=ps_new.ay,
+            distance=distance,
+            steer_wheel=cmd.steer_wheel,
+            delta=0.5 * (theta[0] + theta[1]),
+            r_ref=cout.r_ref,
+            r_des=cout.r_des,
+            torque=cout.torque,
+            lb=cout.lb,
+            ub=cout.ub,
+            fz=pout.fz,
+            fx=pout.fx,
+            fy=pout.fy,
+            alpha=pout.alpha,
+            slip=pout.slip,
+            utilisation=util,
+            power=pout.p_batt,
+            energy=ps_new.e_batt,
+            pedal=cmd.pedal,
+            brake_pressure=cmd.brake_pressure,
+            target_speed=cmd.target_speed,
+            alloc_status=st,
+        )
+        new = _Carry(
+            plant=ps_new,
+            ctrl=ctrl_state,
+            drv=drv_state,
+            cmd_hist=hist,
+            distance=distance,
+            flags=flags,
+        )
+        return new, rec
+
+    body = jax.checkpoint(period_step) if config.checkpoint else period_step
+    final, trace = jax.lax.scan(body, carry0, jnp.arange(n_steps))
+    kp = _kpis.compute(
+        trace, jnp.minimum(man.duration, n_steps * period), man.t_event, cp.geometry.wheelbase
+    )
+    trace = decimate(trace, config.decimate)
+    return SimResult(trace=trace, kpis=kp, status=final.flags, final_plant=final.plant)
+
+
+@eqx.filter_jit
+def simulate_batch(scenarios: Scenario, config: SimConfig | None = None) -> SimResult:
+    """Simulate a batch of scenarios (leading axis on every leaf) in one compiled call."""
+    if config is None:
+        config = SimConfig()
+    return jax.vmap(lambda s: simulate(s, config))(scenarios)
+
+
+def decimate(trace: _kpis.Trace, k: int) -> _kpis.Trace:
+    """Every k-th controller step of a trace (the last of each group of k; time axis first,
+    or second under a batch axis is NOT supported: call it per scenario). KPIs are always
+    computed from the full-rate trace before decimation."""
+    if k == 1:
+        return trace
+    return jax.tree.map(lambda a: a[k - 1 :: k], trace)
+
+
+def stack_scenarios(scenarios) -> Scenario:
+    """Stack a list of `Scenario`s along a new leading batch axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
