@@ -1,0 +1,23 @@
+"""Smoke runs of the benchmark scripts (tiny sizes): they run and agree with NumPy."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_tire_smoke(tmp_path):
+    rep = _load("bench_tire").main(["--out", str(tmp_path), "--n", "2000", "--repeats", "1"])
+    # float32 JAX vs float64 NumPy on forces up to ~3 kN: agreement to float32 round-off
+    assert rep["max_abs_difference_N"] < 0.5
+    assert json.loads((tmp_path / "bench_tire.json").read_text())["n_tires"] == 2000
