@@ -1,15 +1,82 @@
 """tvsjax: a JAX-differentiable, batched simulator and tuner for the PER22 torque vectoring
 controller (see `TVS_SPEC.md` in the project's shared spec for every equation and constant).
 
-The public API is re-exported here; implementation lives in one module per concept:
+The data flow reads from the module names:
 
-    steering -> kinematics -> tire -> controller -> allocator -> dynamics -> simulate
+    steering -> kinematics -> tire -> controller -> allocator -> dynamics -> simulate -> kpis
 
-Importing tvsjax never changes global JAX state (no x64, no XLA flags).
+with `manoeuvres` and `driver` feeding the closed loop, and `ttc` / `synthetic` / `tirefit`
+for tire data. The names below are the public API; everything else is reachable through its
+module. Importing tvsjax never changes global JAX state (no x64, no XLA flags).
 """
 
+from tvsjax import (
+    allocator,
+    controller,
+    driver,
+    dynamics,
+    kinematics,
+    kpis,
+    manoeuvres,
+    params,
+    simulate,
+    steering,
+    synthetic,
+    tire,
+    tirefit,
+    ttc,
+)
 from tvsjax._errors import UserError
+from tvsjax.allocator import AllocatorConfig, AllocStatus, build_problem, solve, solve_exact
+from tvsjax.controller import Allocation, ControllerParams
+from tvsjax.dynamics import PlantParams, PlantState
+from tvsjax.kinematics import Geometry
+from tvsjax.simulate import Scenario, SimConfig, Status, simulate_batch
+from tvsjax.steering import SteeringParams
+from tvsjax.tire import TireParams, fx_max, load_params, save_params, tire_forces
+from tvsjax.tirefit import fit_tire
+from tvsjax.ttc import TireData, load_runs
 
 __version__ = "0.1.0"
 
-__all__ = ["UserError", "__version__"]
+__all__ = [
+    "Allocation",
+    "AllocStatus",
+    "AllocatorConfig",
+    "ControllerParams",
+    "Geometry",
+    "PlantParams",
+    "PlantState",
+    "Scenario",
+    "SimConfig",
+    "Status",
+    "SteeringParams",
+    "TireData",
+    "TireParams",
+    "UserError",
+    "__version__",
+    "allocator",
+    "build_problem",
+    "controller",
+    "driver",
+    "dynamics",
+    "fit_tire",
+    "fx_max",
+    "kinematics",
+    "kpis",
+    "load_params",
+    "load_runs",
+    "manoeuvres",
+    "params",
+    "save_params",
+    "simulate",
+    "simulate_batch",
+    "solve",
+    "solve_exact",
+    "steering",
+    "synthetic",
+    "tire",
+    "tirefit",
+    "tire_forces",
+    "ttc",
+]
