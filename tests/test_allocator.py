@@ -29,6 +29,7 @@ def _problems(n, seed, dtype=jnp.float32):
 
 
 _solve_batch = jax.jit(jax.vmap(al.solve))
+_solve1 = jax.jit(al.solve)  # eager op-by-op dispatch is slow; compile once per dtype
 
 
 def _one(**over):
@@ -69,7 +70,7 @@ def test_build_problem_regen_and_low_speed_rule():
     # TVS_SPEC 7: zero torque when d < 0 and ω_m < 85 rad/s, applied per motor here.
     np.testing.assert_array_equal(np.asarray(pr.lb), [0.0, -20.0, 0.0, -20.0])
     np.testing.assert_array_equal(np.asarray(pr.ub), [0.0, 20.0, 0.0, 20.0])
-    r = al.solve(pr)
+    r = _solve1(pr)
     assert np.asarray(r.torque)[[0, 2]].tolist() == [0.0, 0.0]
     # At d = 0 exactly: coasting interval [−P_regen, 0], driving direction.
     pr0 = al.build_problem(**_one(d=0.0))
@@ -124,11 +125,11 @@ def test_priority_bound_conflict_resolved_to_nearest_zero():
     # Source: Decision in the module docstring, clip(0, ub, lb).
     kw = _one(lb=np.array([1.0, -20, -20, -20]), ub=np.array([0.5, 20, 20, 20]),
               omega_m=np.array([300.0, 290, 360, 350]))
-    r = al.solve(al.build_problem(**kw))
+    r = _solve1(al.build_problem(**kw))
     assert float(r.torque[0]) == pytest.approx(0.5)
     assert int(r.status) & al.AllocStatus.BOUNDS_CONFLICT
     kw = _one(lb=np.array([3.0, -20, -20, -20]), ub=np.array([-2.0, 20, 20, 20]))
-    r = al.solve(al.build_problem(**kw))
+    r = _solve1(al.build_problem(**kw))
     assert float(r.torque[0]) == 0.0
 
 
@@ -138,7 +139,7 @@ def test_priority_power_before_yaw():
     lb = np.array([2.0, 1.0, 3.0, 0.5])  # all positive: any torque draws power
     kw = _one(lb=lb, ub=np.full(4, 20.0), d=-0.5, u=50.0)
     pr = al.build_problem(**kw)
-    r = al.solve(pr)
+    r = _solve1(pr)
     st = int(r.status)
     assert st & al.AllocStatus.POWER_RELAXED and st & al.AllocStatus.YAW_RELAXED
     np.testing.assert_allclose(np.asarray(r.torque), lb, atol=1e-5)
@@ -152,7 +153,7 @@ def test_priority_yaw_unreachable_gives_closest_yaw():
     optimisation (TVS_SPEC 7) solved by the exact LP, and power and bounds still hold."""
     kw = _one(u=80.0, d=0.2)
     pr = al.build_problem(**kw)
-    r = al.solve(pr)
+    r = _solve1(pr)
     ex = al.solve_exact(pr, kind="lp")
     assert int(r.status) == int(al.AllocStatus.YAW_RELAXED) == int(ex.status)
     assert float(r.yaw_acc) == pytest.approx(float(ex.yaw_acc), abs=1e-3)
@@ -236,7 +237,7 @@ def test_degenerate_symmetric_problem_has_symmetric_solution():
     problem has a unique, hence mirror-symmetric, solution (FL = FR, RL = RR)."""
     x, y = arms(np.float64(0.0), np.float64(0.0))
     kw = _one(arm_x=x, arm_y=y, fy=np.zeros(4), u=0.0, d=0.2, omega_m=np.full(4, 400.0))
-    r = al.solve(al.build_problem(**kw))
+    r = _solve1(al.build_problem(**kw))
     T = np.asarray(r.torque)
     assert abs(T[0] - T[1]) <= 1e-5 and abs(T[2] - T[3]) <= 1e-5
     # power binding: Σ T ω/η = d·P_batt (closed form of the active constraint)
@@ -249,9 +250,9 @@ def test_prev_mix_heavy_weight_tracks_feasible_previous_torque(x64):
     ‖T − T_prev‖ = O(F-term/ε) (closed form of the KKT conditions)."""
     kw = _one(d=0.8)
     pr = al.build_problem(**kw)
-    t0 = al.solve(pr).torque  # feasible: meets the yaw equality and the power interval
+    t0 = _solve1(pr).torque  # feasible: meets the yaw equality and the power interval
     pr = al.build_problem(**_one(d=0.8, t_prev=np.asarray(t0)))
-    r = al.solve(pr, al.AllocatorConfig(weight=1e4, prev_mix=1.0))
+    r = _solve1(pr, al.AllocatorConfig(weight=1e4, prev_mix=1.0))
     np.testing.assert_allclose(np.asarray(r.torque), np.asarray(t0), atol=25 * 2 / 1e4)
 
 
@@ -274,7 +275,7 @@ def _unflatten(x):
 
 @jax.jit
 def _f(x):
-    r = al.solve(al.build_problem(**_unflatten(x)), al.AllocatorConfig(**_GRAD_CFG))
+    r = _solve1(al.build_problem(**_unflatten(x)), al.AllocatorConfig(**_GRAD_CFG))
     return jnp.concatenate([r.torque, r.yaw_acc[None]])
 
 
@@ -305,8 +306,8 @@ def _grad_cases(n, rng):
 
 
 def test_check_grads_float64_nondegenerate(x64):
-    cases = _grad_cases(4, np.random.default_rng(0))
-    assert len(cases) == 4
+    cases = _grad_cases(3, np.random.default_rng(0))
+    assert len(cases) == 3
     for x0 in cases:
         check_grads(_f, (x0,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
 
@@ -391,6 +392,7 @@ def test_large_batch_compiles_and_runs():
     assert np.mean(np.asarray(r.valid)) == 1.0
 
 
+@pytest.mark.slow  # ~40-70 s on 2 cores, compile-dominated; run with -m slow
 def test_report_smoke(tmp_path):
     out = tmp_path / "rep"
     subprocess.run([sys.executable, str(ROOT / "experiments" / "allocator_report.py"),

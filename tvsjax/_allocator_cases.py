@@ -123,7 +123,8 @@ def random_inputs(n: int, seed: int = 0, categories=CATEGORIES) -> dict[str, np.
 
 
 def sequence_inputs(n: int = 400, v: float = 6.0, seed: int = 1) -> dict[str, np.ndarray]:
-    """A slowly varying sequence (f = 0.015 s steps): slalom steering at constant speed v.
+    """A slowly varying sequence (f = 0.015 s steps): slalom steering at constant speed v,
+    part throttle, wheel speeds with 0.2 % sensor noise.
 
     The yaw target, steering and lateral forces vary smoothly; the LP optimum may jump between
     vertices from step to step (PER's chatter at 6 m/s, TVS_SPEC 7).
@@ -133,7 +134,7 @@ def sequence_inputs(n: int = 400, v: float = 6.0, seed: int = 1) -> dict[str, np
     steer = 0.25 * np.sin(2 * np.pi * 0.4 * tt)
     r = v * steer / (L_F + L_R + 0.24 / 9.81 * v**2)
     wv = np.stack([v + S_F * r, v - S_F * r, v + S_R * r, v - S_R * r], -1)
-    omega_m = wv / R_EFF * GR
+    omega_m = wv / R_EFF * GR * (1 + 0.002 * rng.standard_normal((n, 4)))  # sensor noise
     x, y = arms(steer, 0.9 * steer)
     fy = steer[:, None] * 4000.0 * np.array([1.0, 1.0, 0.9, 0.9])
     t_sl = 18.0 + 2.0 * np.sin(2 * np.pi * 0.3 * tt)[:, None] * np.ones(4)
@@ -141,7 +142,10 @@ def sequence_inputs(n: int = 400, v: float = 6.0, seed: int = 1) -> dict[str, np
     af = C_T2F * x / J
     off = np.sum(y * fy, -1) / J
     u = off + 0.3 * np.sin(2 * np.pi * 0.4 * tt + 0.5) * (af * ub).__abs__().sum(-1)
-    d = 0.6 + 0.2 * np.sin(2 * np.pi * 0.2 * tt) + 0.0 * rng.standard_normal(n)
+    # part throttle: the power limit binds, where front and rear motors deliver almost the same
+    # force per watt (C_T2F·η/ω_m: 29/ω_f vs 35/(1.2·ω_f)), so the LP optimum is nearly
+    # degenerate and flips between front- and rear-heavy vertices.
+    d = 0.25 + 0.05 * np.sin(2 * np.pi * 0.2 * tt)
     return dict(
         lb=lb, ub=ub, omega_m=omega_m, c_t2f=np.broadcast_to(C_T2F, (n, 4)).copy(), arm_x=x,
         arm_y=y, fy=fy, J=np.full(n, J), u=u, d=d, p_batt=np.full(n, P_BATT),
