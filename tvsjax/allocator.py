@@ -40,8 +40,13 @@ weight `ε = AllocatorConfig.weight` and the mix `m = AllocatorConfig.prev_mix` 
 copper losses, so among (nearly) equal-force allocations it picks the most efficient one, it
 makes the allocation a stateless, continuous function of the controller's quantities (no vertex
 chatter), and it bounds the force lost against the LP by (ε/2)·Σ (T_LP,i/T_s)² · F_s. m > 0 adds
-a rate penalty towards the previous torques (smoother, but history dependent); both weights are
-array leaves, so they can be tuned.
+a rate penalty towards the previous torques (history dependent); both are array leaves, so
+they can be tuned. **Decision:** ε = 0.01 by default, measured (experiments/allocator_report.py,
+10⁴ random problems, float32): max torque error against the exact QP 4.4e-4 N·m and max LP
+force gap 0.19 % of the box force; ε = 0.02 gives 2.0e-4 N·m / 0.36 %, ε = 0.03 breaks the
+0.5 % gap target (0.65 %), ε = 0.003 the 1e-3 N·m accuracy target (float32 rounding of
+c + νa + μp is amplified by 1/ε). Larger ε damps torque chatter on nearly degenerate LPs more
+(the solution is Lipschitz in the data with a constant ~1/ε), at the cost of force.
 
 **Solver** (`solve`): exact and of fixed work, in float32 or float64.
 With multipliers ν (yaw) and μ (power) the minimiser over the box is separable and closed form,
@@ -50,14 +55,15 @@ With multipliers ν (yaw) and μ (power) the minimiser over the box is separable
 solved exactly by evaluating it at the breakpoints and interpolating in the bracket. If the
 resulting power lies in the interval, that is the optimum (KKT with μ = 0). (B) otherwise the
 power is active at the violated side; every active set with at least two free torques (33 of
-them) gives (ν, μ) from a 2×2 solve, and the candidate whose clipped `t(ν, μ)` has the smallest
-constraint residual is kept (a zero residual certifies the KKT point; this also covers the
-degenerate problems whose feasible set is a single face, where dual Newton methods diverge).
-(C) `refine_steps` Newton steps on the dual at the identified active set refine (ν, μ) in the
-working precision; the last one is the only step that is differentiated, which is implicit
-differentiation of the KKT conditions (the gradient of the exact solution for that active set).
-No data-dependent loop, no linear-algebra library call (2×2 systems by hand), so vmapped
-batches of any size compile to fused elementwise code.
+them) gives (ν, μ) from a 2×2 solve (plus one step of iterative refinement), and the candidate
+whose clipped `t(ν, μ)` has the smallest constraint residual is kept (a zero residual
+certifies the KKT point). Degenerate feasible sets (a level held at the edge of what the level
+above allows) are reduced to their optimal face first (`_levels`), so no multiplier has to go to
+infinity. (C) `refine_steps` Newton steps on the dual at the identified active set refine (ν, μ)
+in the working precision; the last one is the only step that is differentiated, which is
+implicit differentiation of the KKT conditions (the gradient of the exact solution for that
+active set). No data-dependent loop, no linear-algebra library call (2×2 systems by hand),
+so vmapped batches of any size compile to fused elementwise code.
 
 Scaling: torques by `T_s`, the yaw row by its largest coefficient, the power row by its largest
 coefficient; equality-row scaling does not change the solution, so the scale factors are not
@@ -230,7 +236,8 @@ class AllocatorConfig(eqx.Module):
     Attributes:
         weight: ε, the regularisation weight (array leaf, tunable, > 0), in units of
             (full-scale torque)² per F_s of force; see the module docstring. The force lost
-            against the LP is at most (ε/2)·Σ(T_LP/T_s)²·F_s, i.e. ≤ 2ε·F_s = 17.5 N at 0.01.
+            against the LP is at most (ε/2)·Σ(T_LP/T_s)²·F_s, i.e. ≤ 2ε·F_s = 17.5 N at 0.01
+            (default; see the Decision in the module docstring).
         prev_mix: m in [0, 1], the regularisation reference T_ref = m·T_prev (array leaf).
             0: towards zero (minimum copper loss, default); 1: towards the previous torques.
         refine_steps: Newton refinement steps at the identified active set (static, ≥ 1);
