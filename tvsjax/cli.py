@@ -18,7 +18,7 @@ import sys
 from tvsjax._errors import UserError
 
 # (module, attribute) of each subcommand's `register` function, in --help order.
-_SUBCOMMANDS: tuple[str, ...] = ("tvsjax._cli_tire",)
+_SUBCOMMANDS: tuple[str, ...] = ("tvsjax._cli_tire", "tvsjax._cli_simulate")
 
 
 def build_parser() -> argparse.ArgumentParser:
