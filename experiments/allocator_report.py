@@ -220,20 +220,23 @@ def backends(n, seed):
         if s not in qpsolvers.available_solvers:
             out[s] = {"available": False}
             continue
-        row = {"available": True}
-        r = al.solve_exact(probs, kind="qp", solver=s)
-        e = np.max(np.abs(r.torque - ref_qp.torque), -1)
-        row["qp"] = {"us_per_solve": 1e6 * r.seconds / n, "max_torque_diff_vs_daqp_Nm":
+        # the slow backends (ms per solve; ProxQP's QP mode ~0.2 s at defaults) on a subset
+        m = n if s in ("daqp", "quadprog", "piqp") else min(n, 200)
+        sub = jax.tree.map(lambda x, m=m: x[:m], probs)
+        row = {"available": True, "n": m}
+        r = al.solve_exact(sub, kind="qp", solver=s)
+        e = np.max(np.abs(r.torque - ref_qp.torque[:m]), -1)
+        row["qp"] = {"us_per_solve": 1e6 * r.seconds / m, "max_torque_diff_vs_daqp_Nm":
                      float(e.max()), "p99_torque_diff_Nm": float(np.percentile(e, 99)),
                      "failed_fraction": float(np.mean(~r.found))}
         if s != "quadprog":
-            r = al.solve_exact(probs, kind="lp", solver=s)
-            gap = np.asarray(probs.direction) * (ref_lp.force - r.force)
-            row["lp"] = {"us_per_solve": 1e6 * r.seconds / n,
+            r = al.solve_exact(sub, kind="lp", solver=s)
+            gap = np.asarray(sub.direction) * (ref_lp.force[:m] - r.force)
+            row["lp"] = {"us_per_solve": 1e6 * r.seconds / m,
                          "max_abs_force_diff_vs_daqp_N": float(np.max(np.abs(gap))),
                          "max_abs_yaw_residual_rad_s2": float(np.max(np.abs(r.yaw_residual))),
                          "max_torque_diff_vs_daqp_Nm": float(np.max(np.abs(r.torque
-                                                                           - ref_lp.torque))),
+                                                                           - ref_lp.torque[:m]))),
                          "failed_fraction": float(np.mean(~r.found))}
         else:
             row["lp"] = "rejects P = 0"
