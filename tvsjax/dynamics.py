@@ -623,6 +623,34 @@ def _rates(params, y, w: _Wheel, t_wheel, drag):
     return jnp.concatenate([jnp.stack([ax + r * vy, ay - r * vx, yaw_acc]), om_dot])
 
 
+def _solve_arrow(jac, c, rhs):
+    """Solve (I − c·J)x = rhs for the 7×7 Jacobian with a diagonal wheel block.
+
+    `jac` = (J_bb (3, 3), J_bw (3, 4), J_wb (4, 3), J_ww diagonal (4,)). The wheel unknowns are
+    eliminated (their pivots 1 − c·J_ww >= 1 after the guard), leaving a 3×3 Schur complement
+    solved by the adjugate (Cramer's rule): no pivoting, fixed small cost, quick to compile and
+    to differentiate in reverse mode.
+    """
+    j_bb, j_bw, j_wb, j_ww = jac
+    m_bb = jnp.eye(3, dtype=rhs.dtype) - c * j_bb
+    m_bw, m_wb = -c * j_bw, -c * j_wb
+    d = 1.0 - c * j_ww
+    rb, rw = rhs[:3], rhs[3:]
+    s = m_bb - (m_bw / d) @ m_wb
+    x_b = _solve3(s, rb - m_bw @ (rw / d))
+    x_w = (rw - m_wb @ x_b) / d
+    return jnp.concatenate([x_b, x_w])
+
+
+def _solve3(a, b):
+    """x = a⁻¹b for a 3×3 matrix by the adjugate."""
+    c0 = jnp.cross(a[1], a[2])
+    c1 = jnp.cross(a[2], a[0])
+    c2 = jnp.cross(a[0], a[1])
+    det = jnp.dot(a[0], c0)
+    return (c0 * b[0] + c1 * b[1] + c2 * b[2]) / det
+
+
 def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, h):
     p = params
     px, py = p.geometry.positions()
@@ -684,7 +712,7 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
         ]
     )
     body_wheel = jnp.stack([dw.fxb[3] / m, dw.fyb[3] / m, (px * dw.fyb[3] - py * dw.fxb[3]) / izz])
-    jac = jnp.block([[body_body, body_wheel], [d_om[:3].T, jnp.diag(d_om[3])]])
+    jac = (body_body, body_wheel, d_om[:3].T, d_om[3])  # arrow structure: wheel block diagonal
 
     def lin_w(w, z):
         """w + dW·z for a 7-vector z (per wheel: z[0:3] body, z[3+i] own spin)."""
@@ -692,20 +720,18 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
         return jax.tree_util.tree_map(lambda q, dq: q + jnp.sum(dq * zw, axis=0), w, dw)
 
     f0 = _rates(p, y0, w0, t_wheel, drag0)
-    eye7 = jnp.eye(7, dtype=y0.dtype)
     if p.integrator == "euler":
-        k1 = jnp.linalg.solve(eye7 - h * jac, f0)
+        k1 = _solve_arrow(jac, h, f0)
         delta = h * k1
         w1 = lin_w(w0, delta)
         drag1 = drag0 + ddrag * delta[0]
     else:  # ROS2 (Verwer et al. 1999), gamma = 1 + 1/sqrt(2)
         gh = _ROS2_GAMMA * h
-        lu = jax.scipy.linalg.lu_factor(eye7 - gh * jac)
-        k1 = jax.scipy.linalg.lu_solve(lu, f0)
+        k1 = _solve_arrow(jac, gh, f0)
         y_star = y0 + h * k1
         w_star = forces(y_star)
         drag_star, _ = _drag(p, y_star[0])
-        k2 = jax.scipy.linalg.lu_solve(lu, _rates(p, y_star, w_star, t_wheel, drag_star) - 2 * k1)
+        k2 = _solve_arrow(jac, gh, _rates(p, y_star, w_star, t_wheel, drag_star) - 2 * k1)
         delta = h * (1.5 * k1 + 0.5 * k2)
         # applied (substep-mean) forces: Δ/h = ½[f(y0) + γhJk1] + ½[f(y*) + γhJk2]
         wa, wb = lin_w(w0, gh * k1), lin_w(w_star, gh * k2)
