@@ -12,6 +12,7 @@ module. Importing tvsjax never changes global JAX state (no x64, no XLA flags).
 
 from tvsjax import (
     allocator,
+    config,
     controller,
     driver,
     dynamics,
@@ -57,6 +58,7 @@ __all__ = [
     "__version__",
     "allocator",
     "build_problem",
+    "config",
     "controller",
     "driver",
     "dynamics",
