@@ -320,18 +320,15 @@ def test_low_speed_spin_is_stable(x64):
     assert abs(float(sf.vy)) < 0.05 and abs(float(sf.r)) < 0.05
 
 
-def test_gradients_finite_at_singular_points_and_match_fd(x64):
-    """One compiled reverse-mode gradient (w.r.t. every plant parameter and the initial state)
-    used at standstill, under wheel lift, and on a smooth open-loop run checked against central
-    differences. Reverse-mode compilation of the plant is slow on CPU (~40-70 s, see the module
-    report), so this is the only gradient compile in the default run; n_substeps = 2 keeps it
-    smaller (the same code path as the default)."""
+GRAD_STEPS = 60
+
+
+def _grad_setup():
     p = D.PlantParams.per22(n_substeps=2)
-    n = 60
-    t = DT * jnp.arange(n)
+    t = DT * jnp.arange(GRAD_STEPS)
     u = D.PlantInput(
         steer=0.3 * jnp.sin(2 * math.pi * 0.8 * t),
-        torque=jnp.broadcast_to(jnp.asarray([12.0, 14.0, 16.0, 18.0]), (n, 4)),
+        torque=jnp.broadcast_to(jnp.asarray([12.0, 14.0, 16.0, 18.0]), (GRAD_STEPS, 4)),
         brake=jnp.where(t > 0.6, 0.5, 0.0),
     )
 
@@ -339,22 +336,72 @@ def test_gradients_finite_at_singular_points_and_match_fd(x64):
         sf, out = D.simulate_open_loop(pp, s0, u, DT)
         return sf.x + 5.0 * sf.y + jnp.mean(jnp.square(out.ay)) + 1e-4 * sf.e_batt
 
-    grad = jax.jit(jax.value_and_grad(kpi, argnums=(0, 1)))
-    # wheel lift: the lateral-acceleration state unloads the inner wheels below zero
-    assert float(jnp.min(D.wheel_loads(p, 15.0, 0.0, 40.0))) < 0
     lift = eqx.tree_at(lambda s: s.ay, D.PlantState.initial(15.0, p), jnp.asarray(40.0))
-    for s0 in (D.PlantState.at_rest(), lift, D.PlantState.initial(10.0)):
+    assert float(jnp.min(D.wheel_loads(p, 15.0, 0.0, 40.0))) < 0  # inner wheels lifted
+    return p, kpi, (D.PlantState.at_rest(), lift, D.PlantState.initial(10.0))
+
+
+_FD_PARAMS = (("mass", 1e-3), ("cla", 1e-4), ("izz", 1e-3), ("h_cg", 1e-5))
+
+
+def test_forward_mode_derivatives_finite_and_match_fd(x64):
+    """Directional derivatives (forward mode, cheap to compile) w.r.t. four plant parameters at
+    once and all tire coefficients, through 60 controller steps: finite at standstill, under
+    wheel lift, and equal to central differences on a smooth run."""
+    p, kpi, states = _grad_setup()
+    names = [n for n, _ in _FD_PARAMS]
+
+    def directional(p, s0, which):
+        zeros = jax.tree_util.tree_map(jnp.zeros_like, p)
+        tang = eqx.tree_at(lambda q: [getattr(q, k) for k in names], zeros, list(which[:4]))
+        tang = eqx.tree_at(lambda q: q.tire, tang, jax.tree_util.tree_map(jnp.ones_like, p.tire))
+        tang = eqx.tree_at(
+            lambda q: q.tire, tang, jax.tree_util.tree_map(lambda x: x * which[4], tang.tire)
+        )
+        return jax.jvp(lambda q: kpi(q, s0), (p,), (tang,))
+
+    jvp = jax.jit(directional)
+    for s0 in states:
+        val, d = jvp(p, s0, jnp.ones(5))
+        assert np.isfinite(float(val)) and np.isfinite(float(d))
+    f = jax.jit(kpi)
+    s0 = states[-1]
+    for j, (name, h) in enumerate(_FD_PARAMS):
+        base = getattr(p, name)
+        fp = float(f(eqx.tree_at(lambda q, k=name: getattr(q, k), p, base + h), s0))
+        fm = float(f(eqx.tree_at(lambda q, k=name: getattr(q, k), p, base - h), s0))
+        _, d = jvp(p, s0, jnp.zeros(5).at[j].set(1.0))
+        assert float(d) == pytest.approx((fp - fm) / (2 * h), rel=1e-4, abs=1e-8), name
+
+
+@pytest.mark.slow
+def test_reverse_mode_gradients_finite_and_match_fd(x64):
+    """Reverse mode w.r.t. every plant parameter and the initial state. Slow only because XLA
+    compiles the reverse pass of the plant step slowly on CPU (about 1-2 min here)."""
+    p, kpi, states = _grad_setup()
+    grad = jax.jit(jax.value_and_grad(kpi, argnums=(0, 1)))
+    for s0 in states:
         val, g = grad(p, s0)
         assert np.isfinite(float(val))
         for leaf in jax.tree_util.tree_leaves(g):
             assert np.all(np.isfinite(np.asarray(leaf)))
-    # agrees with central differences (float64) on the smooth run from 10 m/s
     f = jax.jit(kpi)
-    s0 = D.PlantState.initial(10.0)
-    gp = g[0]
-    for name, h in (("mass", 1e-3), ("cla", 1e-4), ("izz", 1e-3), ("h_cg", 1e-5)):
+    s0 = states[-1]
+    for name, h in _FD_PARAMS:
         base = getattr(p, name)
         fp = float(f(eqx.tree_at(lambda q, k=name: getattr(q, k), p, base + h), s0))
         fm = float(f(eqx.tree_at(lambda q, k=name: getattr(q, k), p, base - h), s0))
-        fd = (fp - fm) / (2 * h)
-        assert float(getattr(gp, name)) == pytest.approx(fd, rel=1e-4, abs=1e-8), name
+        assert float(getattr(g[0], name)) == pytest.approx((fp - fm) / (2 * h), rel=1e-4), name
+
+
+def test_numpy_plant_parity():
+    # experiments/numpy_plant.py (same equations; forward-difference Jacobian) vs the JAX step
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "numpy_plant.py"
+    spec = importlib.util.spec_from_file_location("numpy_plant", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    worst = mod.parity_check(n_steps=8, n=3)
+    assert max(worst.values()) < 1e-6, worst
