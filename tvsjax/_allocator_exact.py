@@ -169,7 +169,7 @@ def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
 def solve_exact(
     problems,
     *,
-    kind: Literal["lp", "qp"] = "qp",
+    kind: Literal["lp", "qp"] = "lp",
     solver: str = "daqp",
     config=None,
     lp_solver: str | None = None,
@@ -180,8 +180,9 @@ def solve_exact(
 
     Args:
         problems: an `AllocationProblem` (arrays (4,)/() or (B, 4)/(B,)); any array type.
-        kind: "lp", the LP of TVS_SPEC 7 (maximise force); or "qp", the regularised problem
-            that `allocator.solve` solves (weights from `config`, default AllocatorConfig()).
+        kind: "lp" (default), the LP of TVS_SPEC 7 (maximise force); or "qp", the regularised
+            problem that `allocator.solve` solves (weights from `config`, default
+            AllocatorConfig()).
         solver: qpsolvers backend for the primary problem ("daqp" default: exact active set,
             LP and QP; "quadprog" QP only; "highs", "proxqp", "osqp", "clarabel", "piqp").
         lp_solver: backend for the secondary (yaw-error) LP; default `solver` if it accepts
@@ -241,7 +242,7 @@ def solve_exact(
     return res
 
 
-def exact_callback(problem, *, kind: Literal["lp", "qp"] = "qp", solver: str = "daqp",
+def exact_callback(problem, *, kind: Literal["lp", "qp"] = "lp", solver: str = "daqp",
                    config=None):
     """`solve_exact` inside jit: a `jax.pure_callback`, vmappable (vmap_method="broadcast_all").
 
