@@ -21,3 +21,10 @@ def test_bench_tire_smoke(tmp_path):
     # float32 JAX vs float64 NumPy on forces up to ~3 kN: agreement to float32 round-off
     assert rep["max_abs_difference_N"] < 0.5
     assert json.loads((tmp_path / "bench_tire.json").read_text())["n_tires"] == 2000
+
+
+def test_bench_closed_loop_smoke(tmp_path):
+    rep = _load("bench_closed_loop").main(["--out", str(tmp_path), "--smoke"])
+    for row in rep["jax_differentiable"] + rep["jax_exact_allocator_callback"]:
+        assert row["car_steps_per_s"] > 0 and row["numerical_failures"] == 0
+    assert (tmp_path / "bench_closed_loop.json").exists()

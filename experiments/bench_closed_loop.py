@@ -1,0 +1,166 @@
+"""Benchmark: closed-loop car-steps per second of the batched simulator.
+
+Reports, on this machine, for batches of B scenarios (default 1, 64, 1024, 4096) of a mixed
+manoeuvre set (constant-velocity turns, step steer, skidpad, acceleration, braking):
+
+- compile time (first call) and run time (median of repeats, `block_until_ready`) of
+  `simulate_batch` with the differentiable allocator, as controller periods × scenarios per
+  second ("car-steps/s"; each period is `PlantParams.n_substeps` plant substeps, so plant
+  steps/s is that times larger);
+- (a) the NumPy plant + tire step (`experiments/numpy_plant.py`), vectorised over scenarios,
+  driven open loop with the same number of plant steps, when that module exists;
+- (b) the validation path: the same closed loop with the exact qpsolvers allocator called for
+  each scenario and controller step through `jax.pure_callback` (`Allocation.EXACT`);
+- the peak resident memory of the process.
+
+    python experiments/bench_closed_loop.py --out runs/bench_closed_loop [--batches 1 64 1024 4096]
+        [--duration 2.0] [--repeats 3] [--exact-batches 1 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import pathlib
+import platform
+import resource
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from tvsjax import manoeuvres as man
+from tvsjax import simulate as sim
+from tvsjax._io import write_json
+from tvsjax.controller import Allocation
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+
+def scenario_batch(n: int, duration: float) -> sim.Scenario:
+    kinds = [
+        lambda i: man.constant_velocity_turn(
+            6.0 + 19.0 * (i % 7) / 6, 60.0, t_ramp=0.5, duration=duration
+        ),
+        lambda i: man.step_steer(8.0 + (i % 5) * 3.0, 40.0, t_step=0.5, duration=duration),
+        lambda i: man.skidpad(11.0, duration=duration),
+        lambda i: man.acceleration(duration=duration),
+        lambda i: man.braking(15.0 + (i % 4) * 3.0, t_brake=0.5, duration=duration),
+    ]
+    base = [sim.Scenario.default(kinds[i % len(kinds)](i)) for i in range(min(n, 35))]
+    idx = np.arange(n) % len(base)
+    stacked = sim.stack_scenarios(base)
+    return jax.tree.map(lambda a: a[idx], stacked)
+
+
+def _time(fn, repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        runs.append(time.perf_counter() - t0)
+    med = statistics.median(runs)
+    return max(first - med, 0.0), med
+
+
+def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE):
+    cfg = sim.SimConfig(duration=duration, allocation=allocation)
+    out = []
+    for b in batches:
+        sc = scenario_batch(b, duration)
+        n_periods = sim._n_steps(cfg, sc.controller.period)
+        compile_s, run_s = _time(lambda sc=sc: sim.simulate_batch(sc, cfg), repeats)
+        res = sim.simulate_batch(sc, cfg)
+        steps = b * n_periods
+        out.append(
+            {
+                "batch": b,
+                "periods_per_scenario": n_periods,
+                "compile_s": compile_s,
+                "run_s": run_s,
+                "car_steps_per_s": steps / run_s,
+                "plant_steps_per_s": steps * int(sc.plant.n_substeps) / run_s,
+                "numerical_failures": int(np.sum(np.asarray(res.status) & sim.Status.NUMERICAL)),
+            }
+        )
+        print(
+            f"  {allocation.value:14s} B={b:5d}: compile {compile_s:6.1f} s, run {run_s:7.3f} s,"
+            f" {steps / run_s:12.0f} car-steps/s"
+        )
+    return out
+
+
+def bench_numpy(batches, duration, repeats):
+    """The NumPy plant + tire step (one controller period = n_substeps plant substeps),
+    vectorised over scenarios, open loop with constant inputs (no controller)."""
+    path = HERE / "numpy_plant.py"
+    spec = importlib.util.spec_from_file_location("numpy_plant", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    from tvsjax import dynamics
+
+    plant = mod.NumpyPlant(dynamics.PlantParams.per22())
+    n_periods = max(1, int(round(duration / 0.015)))
+    out = []
+    for b in batches:
+        # cap the NumPy work per measurement; the rate does not depend on the run length
+        steps = min(n_periods, max(5, 20000 // b))
+
+        def go(b=b, steps=steps):
+            st = mod.initial(b, 10.0)
+            for _ in range(steps):
+                st = plant.step(st, np.full(b, 0.2), np.full((b, 4), 10.0), np.zeros(b), 0.015)
+            return st
+
+        times = []
+        for _ in range(max(1, repeats)):
+            t0 = time.perf_counter()
+            go()
+            times.append(time.perf_counter() - t0)
+        t = statistics.median(times)
+        out.append({"batch": b, "periods": steps, "run_s": t, "car_steps_per_s": b * steps / t})
+        print(f"  numpy plant    B={b:5d}: {b * steps / t:12.0f} car-steps/s (plant only)")
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/bench_closed_loop")
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    ap.add_argument("--exact-batches", type=int, nargs="+", default=[1, 16])
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes (the test suite runs this)")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.batches, args.exact_batches, args.duration, args.repeats = [2], [1], 0.3, 1
+
+    print(f"closed loop, {args.duration} s manoeuvres, backend {jax.default_backend()}")
+    report = {
+        "duration_s": args.duration,
+        "jax_differentiable": bench_jax(args.batches, args.duration, args.repeats),
+        "numpy_plant_open_loop": bench_numpy(args.batches, args.duration, args.repeats),
+        "jax_exact_allocator_callback": bench_jax(
+            args.exact_batches, args.duration, max(1, args.repeats - 2), Allocation.EXACT
+        ),
+        "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "hardware": {
+            "cpu_count": os.cpu_count(),
+            "platform": platform.platform(),
+            "jax_backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()],
+            "jax_version": jax.__version__,
+        },
+    }
+    os.makedirs(args.out, exist_ok=True)
+    write_json(os.path.join(args.out, "bench_closed_loop.json"), report)
+    return report
+
+
+if __name__ == "__main__":
+    main()
