@@ -18,7 +18,12 @@ import sys
 from tvsjax._errors import UserError
 
 # (module, attribute) of each subcommand's `register` function, in --help order.
-_SUBCOMMANDS: tuple[str, ...] = ("tvsjax._cli_tire", "tvsjax._cli_simulate")
+_SUBCOMMANDS: tuple[str, ...] = (
+    "tvsjax._cli_tire",
+    "tvsjax._cli_simulate",
+    "tvsjax._cli_export",
+    "tvsjax._cli_sweep",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
