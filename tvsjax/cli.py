@@ -22,7 +22,6 @@ _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax._cli_tire",
     "tvsjax._cli_simulate",
     "tvsjax._cli_export",
-    "tvsjax._cli_sweep",
 )
 
 
