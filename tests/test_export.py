@@ -298,7 +298,7 @@ def test_cli_errors_write_nothing(tmp_path, capsys):
 
     _fails(["export", str(tmp_path / "nope"), "--format", "all"], capsys, "no such run directory")
     _fails(["export", str(unfinished), "--format", "matlab"], capsys, "run not finished")
-    _fails(["export", str(unfinished), "--format", "json"], capsys, "tvsjax tune --resume")
+    _fails(["export", str(unfinished), "--format", "json"], capsys, f"--out {unfinished} --resume")
     _fails(["export", str(other), "--format", "all"], capsys, "not a tvsjax tuning result")
     _fails(["export", str(newer), "--format", "all"], capsys, "version 2")
     _fails(["export", str(notdone), "--format", "all"], capsys, "run not finished")

@@ -382,7 +382,10 @@ def load_result(run_dir: str | os.PathLike) -> dict:
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: not a directory (expected a tvsjax tune run directory)")
     path = run_dir / "result.json"
-    resume = f"resume it with `tvsjax tune --resume {run_dir}`"
+    resume = (
+        f"resume it with `tvsjax tune [JOB.toml] --out {run_dir} --resume` (the job it was "
+        "started with), then export"
+    )
     if not path.is_file():
         if any(run_dir.iterdir()):
             found = "checkpoint.json" if (run_dir / "checkpoint.json").exists() else "no result"
