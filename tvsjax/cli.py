@@ -22,6 +22,7 @@ _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax._cli_tire",
     "tvsjax._cli_simulate",
     "tvsjax._cli_export",
+    "tvsjax._cli_sweep",
 )
 
 
