@@ -21,8 +21,8 @@ from tvsjax._errors import UserError
 _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax._cli_tire",
     "tvsjax._cli_simulate",
+    "tvsjax._cli_tune",
     "tvsjax._cli_export",
-    "tvsjax._cli_sweep",
 )
 
 

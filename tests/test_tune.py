@@ -1,0 +1,162 @@
+"""Tuner: job validation, compile-once step, resume equivalence, gradients, verdict, CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tvsjax import UserError, cli, tune
+
+SMALL = """
+[tune]
+steps = 4
+batch_size = 2
+eval_every = 2
+learning_rate = 0.05
+seed = 3
+[simulation]
+duration = 1.0
+[[train]]
+kind = "constant_velocity_turn"
+speed = [10.0, 14.0]
+steer_deg = 60.0
+t_ramp = 0.2
+duration = 1.0
+[[train]]
+kind = "step_steer"
+speed = 12.0
+steer_deg = 40.0
+t_step = 0.2
+duration = 1.0
+[[heldout]]
+kind = "step_steer"
+speed = 15.0
+steer_deg = 30.0
+t_step = 0.2
+duration = 1.0
+"""
+
+
+def small_spec(**tune_overrides):
+    doc = tomllib.loads(SMALL)
+    doc["tune"].update(tune_overrides)
+    return tune.parse_spec(doc, source="small job")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune_a")
+    traces0 = tune.TRACES["loss"]
+    res = tune.run(small_spec(), out, progress=False, validate=False)
+    return res, out, tune.TRACES["loss"] - traces0
+
+
+def test_default_job_is_valid():
+    spec = tune.default_spec()
+    assert spec.names == ["p_gain", "i_gain", "t_gain", "yaw_rmax", "ku"]
+    assert len(spec.train.runs) == 6 and len(spec.heldout.runs) == 4
+
+
+@pytest.mark.parametrize(
+    "patch, key",
+    [
+        ({"tune": {"steps": 0}}, "tune.steps"),
+        ({"tune": {"bogus": 1}}, "tune.bogus"),
+        ({"tune": {"params": {"gain": True}}}, "tune.params.gain"),
+        ({"tune": {"batch_size": 9}}, "tune.batch_size"),
+        ({"objective": {"yaw": -1.0}}, "objective.yaw"),
+        ({"simulation": {"allocation": "exact"}}, "simulation.allocation"),
+        ({"train": [{"kind": "warp_drive"}]}, "train[0]"),
+    ],
+)
+def test_bad_jobs_name_the_key(patch, key):
+    doc = tomllib.loads(SMALL)
+    for section, val in patch.items():
+        if isinstance(val, dict):
+            doc.setdefault(section, {}).update(val)
+        else:
+            doc[section] = val
+    with pytest.raises(UserError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        tune.parse_spec(doc)
+
+
+def test_step_compiles_once_and_improves(uninterrupted):
+    res, out, traces = uninterrupted
+    # one compilation serves every training step and every held-out evaluation
+    assert traces == 1
+    assert res.summary["nonfinite_gradients"] == 0
+    hist = res.summary["history"]
+    assert len(hist) == 4 and all(np.isfinite(h["loss"]) for h in hist)
+    assert (out / "checkpoint.json").exists() and (out / "result.json").exists()
+    assert (out / "loss_history.png").exists() and (out / "spline.png").exists()
+
+
+def test_resume_reaches_the_same_result(uninterrupted, tmp_path):
+    res_a, _, _ = uninterrupted
+    spec = small_spec()
+    with pytest.raises(tune.Interrupted):
+        tune.run(spec, tmp_path, progress=False, max_steps=2, validate=False)
+    assert not (tmp_path / "result.json").exists()
+    with pytest.raises(UserError, match="--resume"):
+        tune.run(spec, tmp_path, progress=False)
+    traces0 = tune.TRACES["loss"]
+    res_b = tune.run(spec, tmp_path, progress=False, resume=True, validate=True)
+    assert tune.TRACES["loss"] == traces0  # same shapes: no recompilation
+    for k in res_a.theta:
+        np.testing.assert_array_equal(np.asarray(res_a.theta[k]), np.asarray(res_b.theta[k]))
+    assert res_a.summary["history"] == res_b.summary["history"]
+    # validation tables for {baseline, tuned} x {differentiable, exact}, and a verdict
+    tables = res_b.summary["tables"]
+    for lab in ("baseline", "tuned"):
+        for alloc in ("differentiable", "exact"):
+            assert f"{lab}/{alloc}/heldout" in tables
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["format"] == "tvsjax-tune-result" and result["finished"] is True
+    assert isinstance(result["verdict"]["passed"], bool)
+    assert result["controller"]["p_gain"] == pytest.approx(float(res_b.controller.p_gain))
+
+
+def test_resume_refuses_another_jobs_checkpoint(uninterrupted, tmp_path):
+    _, out, _ = uninterrupted
+    shutil.copy(out / "checkpoint.json", tmp_path / "checkpoint.json")
+    with pytest.raises(UserError, match="another job"):
+        tune.run(small_spec(seed=4), tmp_path, progress=False, resume=True)
+
+
+def test_loss_gradient_matches_finite_differences(x64):
+    spec = small_spec()
+    job = tune._config.build_job(spec.train)
+    f = tune.make_loss(spec, job.sim_config)
+    cp0 = jax.tree.map(lambda a: a[0], job.scenarios.controller)
+    theta = tune.init_theta(spec.names, cp0)
+    theta = {k: v + 0.05 for k, v in theta.items()}  # away from PER's point
+    sc = tune._take(job.scenarios, [0, 2])
+    w = jnp.ones(2)
+    (loss, _), g = f(theta, sc, w)
+    rng = np.random.default_rng(0)
+    direction = {k: jnp.asarray(rng.normal(size=np.shape(v))) for k, v in theta.items()}
+    h = 1e-5
+    plus = {k: theta[k] + h * direction[k] for k in theta}
+    minus = {k: theta[k] - h * direction[k] for k in theta}
+    fd = (f(plus, sc, w)[0][0] - f(minus, sc, w)[0][0]) / (2 * h)
+    ad = sum(float(jnp.sum(g[k] * direction[k])) for k in theta)
+    assert np.isfinite(float(loss))
+    assert ad == pytest.approx(float(fd), rel=1e-4, abs=1e-8)
+
+
+def test_cli_show_config_and_errors(tmp_path, capsys):
+    assert cli.main(["tune", "--show-config"]) == 0
+    assert "[tune]" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[tune]\nsteps = -1\n")
+    assert cli.main(["tune", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "tune.steps" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    assert cli.main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
