@@ -23,6 +23,7 @@ _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax._cli_simulate",
     "tvsjax._cli_tune",
     "tvsjax._cli_export",
+    "tvsjax._cli_sweep",
 )
 
 
