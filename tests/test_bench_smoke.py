@@ -28,3 +28,14 @@ def test_bench_closed_loop_smoke(tmp_path):
     for row in rep["jax_differentiable"] + rep["jax_exact_allocator_callback"]:
         assert row["car_steps_per_s"] > 0 and row["numerical_failures"] == 0
     assert (tmp_path / "bench_closed_loop.json").exists()
+
+
+def test_allocator_recorded_smoke(tmp_path):
+    # issue 3 targets on problems recorded from closed-loop runs (float32 and float64)
+    rep = _load("allocator_recorded").main(["--out", str(tmp_path), "--smoke"])
+    for r in (rep["float32"], rep["float64"]):
+        assert r["vs_exact_qp"]["max_torque_err_Nm"] <= 1e-3
+        assert r["vs_exact_lp"]["max_gap_rel_box_force"] <= 5e-3
+        assert r["vs_exact_lp"]["max_yaw_residual_where_lp_meets_equality_rad_s2"] <= 1e-3
+        assert r["max_bound_violation_Nm"] <= 1e-4 and r["max_power_violation_W"] <= 1.0
+        assert r["non_finite_values"] == 0

@@ -205,6 +205,7 @@ class ControllerOutput(eqx.Module):
     fz_est: Array
     status: Array  # allocator status code (0 optimal, see tvsjax.allocator)
     wound_up: Array  # 1 when the anti-windup clamp was active
+    problem: _alloc.AllocationProblem  # the allocation problem of this step (TVS_SPEC 7)
 
 
 # --- stages -----------------------------------------------------------------------------------
@@ -376,27 +377,26 @@ def step(
     u = jnp.clip(u_raw, a_lo, a_hi)
     w = ((u_raw < a_hi) & (u_raw > a_lo)).astype(u.dtype)
 
+    problem = _alloc.build_problem(
+        lb=lb,
+        ub=ub,
+        omega_m=omega_m,
+        c_t2f=cp.c_t2f,
+        arm_x=arm_x,
+        arm_y=arm_y,
+        fy=fy,
+        J=cp.j_z,
+        u=u,
+        d=d,
+        p_batt=cp.p_batt,
+        p_regen=cp.p_regen,
+        eta_m=cp.eta_m,
+        t_prev=state.t_prev,
+    )
     if allocation is Allocation.EQUAL:
         torque = _equal_split(cp, d, lb, ub, omega_m)
-        a_ach = jnp.sum(coef * torque) + yaw_from_fy
         status = jnp.zeros((), dtype=jnp.int32)
     else:
-        problem = _alloc.build_problem(
-            lb=lb,
-            ub=ub,
-            omega_m=omega_m,
-            c_t2f=cp.c_t2f,
-            arm_x=arm_x,
-            arm_y=arm_y,
-            fy=fy,
-            J=cp.j_z,
-            u=u,
-            d=d,
-            p_batt=cp.p_batt,
-            p_regen=cp.p_regen,
-            eta_m=cp.eta_m,
-            t_prev=state.t_prev,
-        )
         if allocation is Allocation.DIFFERENTIABLE:
             res = _alloc.solve(problem, allocator_config)
         else:
@@ -404,6 +404,8 @@ def step(
         torque = res.torque
         status = jnp.asarray(res.status, dtype=jnp.int32)
 
+    # TVS_SPEC 7: no torque when braking below the regen speed (build_problem applies the same
+    # rule inside the allocation; here it also covers the equal-split baseline)
     low_speed_braking = (d < 0) & (jnp.abs(omega_m) < cp.omega_regen_min)
     torque = jnp.where(low_speed_braking, 0.0, torque)
     a_ach = jnp.sum(coef * torque) + yaw_from_fy
@@ -422,5 +424,6 @@ def step(
         fz_est=fz,
         status=status,
         wound_up=1.0 - w,
+        problem=problem,
     )
     return new_state, out

@@ -34,7 +34,7 @@ from tvsjax import dynamics as _dyn
 from tvsjax import kpis as _kpis
 from tvsjax import tire as _tire
 from tvsjax._numerics import safe_norm
-from tvsjax.allocator import AllocatorConfig, AllocStatus
+from tvsjax.allocator import AllocationProblem, AllocatorConfig, AllocStatus
 from tvsjax.controller import Allocation, ControllerParams
 from tvsjax.driver import DriverParams
 from tvsjax.dynamics import PlantParams
@@ -88,6 +88,8 @@ class SimConfig(eqx.Module):
       wheel speed [rad/s], acceleration [m/s²]); all 0 = perfect sensing.
     - `decimate`: keep every k-th controller step in the returned trace.
     - `checkpoint`: rematerialise each period in reverse mode (bounded memory).
+    - `record_allocation`: also return every controller step's allocation problem
+      (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
     """
 
@@ -97,6 +99,7 @@ class SimConfig(eqx.Module):
     noise: tuple[float, float, float, float] = eqx.field(static=True, default=(0.0, 0.0, 0.0, 0.0))
     decimate: int = eqx.field(static=True, default=1)
     checkpoint: bool = eqx.field(static=True, default=True)
+    record_allocation: bool = eqx.field(static=True, default=False)
     allocator: AllocatorConfig = AllocatorConfig()
 
     def __check_init__(self):
@@ -117,6 +120,7 @@ class SimResult(eqx.Module):
     kpis: dict[str, Array]
     status: Array  # int32 `Status` flags
     final_plant: _dyn.PlantState
+    problems: AllocationProblem | None = None  # per step, with `SimConfig.record_allocation`
 
 
 class _Carry(eqx.Module):
@@ -276,15 +280,17 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
             distance=distance,
             flags=flags,
         )
-        return new, rec
+        return new, (rec, cout.problem if config.record_allocation else None)
 
     body = jax.checkpoint(period_step) if config.checkpoint else period_step
-    final, trace = jax.lax.scan(body, carry0, jnp.arange(n_steps))
+    final, (trace, problems) = jax.lax.scan(body, carry0, jnp.arange(n_steps))
     kp = _kpis.compute(
         trace, jnp.minimum(man.duration, n_steps * period), man.t_event, cp.geometry.wheelbase
     )
     trace = decimate(trace, config.decimate)
-    return SimResult(trace=trace, kpis=kp, status=final.flags, final_plant=final.plant)
+    return SimResult(
+        trace=trace, kpis=kp, status=final.flags, final_plant=final.plant, problems=problems
+    )
 
 
 @eqx.filter_jit
