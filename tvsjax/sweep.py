@@ -69,8 +69,9 @@ the same directory is refused. The run directory:
 
 Backends: `LocalBackend` runs the chunks in this process; with more than one JAX device (GPUs,
 or CPU devices forced by `XLA_FLAGS=--xla_force_host_platform_device_count=N` set by the
-caller) it shards every chunk's batch axis over a 1-D `jax.sharding.Mesh` of the devices
-(`NamedSharding`), which gives the same table as one device. `RayBackend` (optional extra
+caller) it runs one chunk per device in each call, the batch axis sharded over a 1-D
+`jax.sharding.Mesh` of the devices (`NamedSharding`); the table equals the one-device table to
+rounding (see `ChunkRunner`). `RayBackend` (optional extra
 `tvsjax[ray]`) starts long-lived actors with explicit `num_cpus` / `num_gpus`; each builds and
 compiles the chunk function once (with a persistent JAX compilation cache in its own process)
 and chunks are actor tasks with retries (`max_restarts`, `max_task_retries`); the driver writes
@@ -96,8 +97,10 @@ import math
 import os
 import re
 import socket
+import sys
 import time
 import tomllib
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -583,9 +586,17 @@ class ChunkRunner:
     """Simulate chunks of design points with ONE compiled program.
 
     `run(values)` takes (m, d) parameter values (m <= `size`), pads them to `size` rows by
-    repeating the last one, and returns (kpis (m, K) float64, status (m,) int64). With several
-    `devices` the batch axis is sharded over a 1-D mesh of them (`size` is rounded up to a
-    multiple of their number) and the base scenario is replicated.
+    repeating the last one, and returns (kpis (m, K) float64, status (m,) int64).
+
+    With several `devices` the compiled call takes one chunk PER DEVICE: its batch axis,
+    (n_devices · size) rows, is sharded over a 1-D mesh of the devices (`NamedSharding`; the
+    base scenario replicated), so every device holds exactly one chunk, the memory bound that
+    `size` sets for one device. The sharded table equals the single-device one to rounding,
+    not bit for bit: XLA emits slightly different floating-point code for the partitioned
+    program, and the closed loop amplifies last-bit differences ~1e3-1e4 times (measured:
+    <= 1e-3 relative in float32 on peak KPIs, <= 1e-11 in float64). Ray and local runs on one
+    device use the same program and are bit-identical.
+    `run_group(blocks)` runs up to n_devices chunks in one call.
     """
 
     def __init__(
@@ -606,13 +617,13 @@ class ChunkRunner:
         self.names = tuple(names)
         self.kpis = tuple(kpis)
         self.x64 = x64
-        self.devices = list(devices) if devices is not None else None
-        n_dev = len(self.devices) if self.devices else 1
-        self.size = -(-size // n_dev) * n_dev
+        self.devices = list(devices) if devices is not None and len(devices) > 1 else None
+        self.n_devices = len(self.devices) if self.devices else 1
+        self.size = size
         self.compile_s: float | None = None
         self._compiled = None
         self._sharding = None
-        if self.devices and len(self.devices) > 1:
+        if self.devices:
             from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
             mesh = Mesh(np.asarray(self.devices), ("batch",))
@@ -623,11 +634,11 @@ class ChunkRunner:
         names_, kpis_ = self.names, self.kpis
 
         def one(base, row):
+            import jax.numpy as jnp
+
             from tvsjax.simulate import simulate
 
             res = simulate(apply_values(base, names_, row), sim_config)
-            import jax.numpy as jnp
-
             return jnp.stack([res.kpis[k] for k in kpis_]), res.status
 
         self._fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
@@ -661,24 +672,42 @@ class ChunkRunner:
         if self._compiled is None:
             t0 = time.perf_counter()
             with _x64(self.x64):
-                args = self._args(np.zeros((self.size, len(self.names))))
-                self._compiled = self._fn.lower(*args).compile()
+                shape = (self.n_devices * self.size, len(self.names))
+                self._compiled = self._fn.lower(*self._args(np.zeros(shape))).compile()
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 
     def run(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """KPIs (m, K) and status (m,) of one chunk of m <= `size` points."""
+        return self.run_group([values])[0]
+
+    def run_group(self, blocks: Sequence[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Up to `n_devices` chunks in one call (missing ones padded with the last)."""
         import jax
 
-        values = np.asarray(values, dtype=float)
-        m = values.shape[0]
-        if not 1 <= m <= self.size or values.shape[1:] != (len(self.names),):
-            raise ValueError(f"values must be (1..{self.size}, {len(self.names)}): {values.shape}")
+        if not 1 <= len(blocks) <= self.n_devices:
+            raise ValueError(f"1..{self.n_devices} chunks per call, got {len(blocks)}")
+        padded = []
+        for values in blocks:
+            values = np.asarray(values, dtype=float)
+            m = values.shape[0]
+            if not 1 <= m <= self.size or values.shape[1:] != (len(self.names),):
+                raise ValueError(
+                    f"values must be (1..{self.size}, {len(self.names)}): {values.shape}"
+                )
+            padded.append(values[np.minimum(np.arange(self.size), m - 1)])
+        padded += [padded[-1]] * (self.n_devices - len(padded))
         self.compile()
-        idx = np.minimum(np.arange(self.size), m - 1)
         with _x64(self.x64):
-            kp, st = self._compiled(*self._args(values[idx]))
+            kp, st = self._compiled(*self._args(np.concatenate(padded)))
             kp, st = jax.device_get((kp, st))
-        return np.asarray(kp, dtype=np.float64)[:m], np.asarray(st, dtype=np.int64)[:m]
+        kp = np.asarray(kp, dtype=np.float64)
+        st = np.asarray(st, dtype=np.int64)
+        out = []
+        for i, values in enumerate(blocks):
+            rows = slice(i * self.size, i * self.size + len(values))
+            out.append((kp[rows], st[rows]))
+        return out
 
 
 # --- tables --------------------------------------------------------------------------------------
@@ -831,9 +860,13 @@ class LocalBackend:
         self.compile_s = self.runner.compile()
 
     def map(self, jobs: Sequence[ChunkJob]) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-        for cid, values in jobs:
-            kp, st = self.runner.run(values)
-            yield cid, kp, st
+        jobs = list(jobs)
+        step = self.runner.n_devices
+        for g in range(0, len(jobs), step):
+            group = jobs[g : g + step]
+            results = self.runner.run_group([v for _, v in group])
+            for (cid, _), (kp, st) in zip(group, results, strict=True):
+                yield cid, kp, st
 
     def close(self) -> None:
         pass
@@ -908,6 +941,7 @@ class RayBackend:
         self._actors: list[Any] = []
         self._started_ray = False
         self._ray = None
+        self._resources: dict[str, float] = {}
 
     def connect(self) -> None:
         """Import Ray and connect (or start a local instance); UserError when that fails."""
@@ -920,22 +954,40 @@ class RayBackend:
         self._ray = ray
         if self.address is not None:
             check_ray_address(self.address)
-        if ray.is_initialized():
-            return
+        if not ray.is_initialized():
+            self._init()
+        res = ray.cluster_resources()
+        self._resources = {k: v for k, v in res.items() if k in ("CPU", "GPU")}
+        need = {"CPU": self.workers * self.num_cpus, "GPU": self.workers * self.num_gpus}
+        for k, v in need.items():
+            if v > self._resources.get(k, 0.0):  # an autoscaler may still add nodes: no error
+                print(
+                    f"tvsjax sweep: warning: {self.workers} Ray workers need {v:g} {k} in all, "
+                    f"the cluster has {self._resources.get(k, 0.0):g} now; actors wait until "
+                    "the resources appear",
+                    file=sys.stderr,
+                )
+
+    def _init(self) -> None:
+        ray = self._ray
         kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
         if self.runtime_env:
             kw["runtime_env"] = self.runtime_env
         try:
-            if self.address is None:
-                ray.init(num_cpus=math.ceil(self.workers * self.num_cpus), **kw)
-            else:
-                ray.init(address=self.address, **kw)
+            with warnings.catch_warnings():
+                # ray.init starts its daemons with fork+exec; JAX warns about any fork, but
+                # nothing of JAX runs in the child before the exec.
+                warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+                if self.address is None:
+                    ray.init(num_cpus=math.ceil(self.workers * self.num_cpus), **kw)
+                else:
+                    ray.init(address=self.address, **kw)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             raise UserError(f"--ray-address {self.address}: cannot connect to Ray: {exc}") from None
         self._started_ray = True
 
     def describe(self) -> dict[str, Any]:
-        res = self._ray.cluster_resources() if self._ray is not None else {}
+        res = self._resources
         return {
             "backend": "ray",
             "address": self.address,
