@@ -646,17 +646,7 @@ def _run_trees(base, r: Run):
 
 def load_config(path: str | os.PathLike) -> Config:
     """Read and validate a TOML job file (`UserError` for a missing file, bad TOML, bad keys)."""
-    path = os.fspath(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise UserError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: is a directory, not a TOML file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: not valid TOML: {exc}") from None
-    return parse_config(doc, source=path)
+    return parse_config(load_document(path), source=os.fspath(path))
 
 
 def load_document(path: str | os.PathLike) -> dict[str, Any]:

@@ -346,15 +346,8 @@ def default_spec() -> TuneSpec:
 
 
 def load_spec(path: str | os.PathLike) -> TuneSpec:
-    path = os.fspath(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise UserError(f"{path}: file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: not valid TOML: {exc}") from None
-    return parse_spec(doc, source=path)
+    """Read and validate a tune job file (`UserError` for a missing file, bad TOML, bad keys)."""
+    return parse_spec(_config.load_document(path), source=os.fspath(path))
 
 
 # --- parameters -------------------------------------------------------------------------------
