@@ -15,6 +15,7 @@ import subprocess
 import sys
 import textwrap
 import warnings
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -411,3 +412,16 @@ def test_jacrev_equals_jacfwd(sens64):
     with jax.enable_x64(True):
         rev = sweep.spec_sensitivities(spec, at="center", mode="jacrev")
     np.testing.assert_allclose(rev.jacobian, sens.jacobian, rtol=1e-8, atol=1e-12)
+
+
+def test_bench_sweep_smoke(tmp_path):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "bench_sweep.py"
+    mod_spec = importlib.util.spec_from_file_location("bench_sweep", path)
+    mod = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(mod)
+    report = mod.main(["--smoke", "--backends", "local", "--out", str(tmp_path)])
+    local = report["results"]["local"]
+    assert local["scenarios_per_s"] > 0 and local["compile_s"] > 0
+    assert json.loads((tmp_path / "bench_sweep.json").read_text())["n"] == 8
