@@ -398,3 +398,38 @@ def test_report_smoke(tmp_path):
     subprocess.run([sys.executable, str(ROOT / "experiments" / "allocator_report.py"),
                     "--smoke", "--out", str(out)], check=True, cwd=ROOT, timeout=300)
     assert (out / "allocator_report.json").exists() and (out / "allocator_report.png").exists()
+
+
+def test_exact_solver_handles_yaw_target_at_a_vertex(x64):
+    # Recorded from a closed-loop run (15 m/s constant-velocity turn, float32 values): the yaw
+    # target lies a hair beyond the most negative yaw acceleration reachable in the box, so the
+    # relaxed equality touches the feasible set in one vertex. DAQP reported both the primary
+    # problem and PER's secondary (yaw-error) LP as failed, and the exact allocator returned
+    # zero torque. The solution is that vertex (closed form: each torque at the bound that
+    # makes its yaw term smallest).
+    from tvsjax.allocator import AllocationProblem
+
+    lb = np.array([-25.0, -25.0, -24.947254180908203, -23.582826614379883])
+    a = np.array([0.29347848892211914, -0.20741401612758636, 0.28980934619903564,
+                  -0.28980934619903564])
+    vertex = np.where(a > 0, lb, -lb)
+    prob = AllocationProblem(
+        lb=lb,
+        ub=-lb,
+        c_t2f=np.array([29.0, 29.0, 35.0, 35.0]),
+        direction=np.asarray(1.0),
+        a_eq=a,
+        b_eq=np.asarray(-26.58678436279297),
+        yaw_offset=np.asarray(24.574748992919922),
+        p_coef=np.array([493.470458984375, 533.4061889648438, 601.2685546875, 636.0560302734375]),
+        p_lo=np.asarray(-10000.0),
+        p_hi=np.asarray(15336.04296875),
+        t_prev=np.array([-25.0, 25.0, -24.89715576171875, 23.54747200012207]),
+    )
+    assert prob.b_eq < a @ vertex  # just outside the reachable range: level 2 relaxes it
+    for kind in ("lp", "qp"):
+        r = al.solve_exact(prob, kind=kind)
+        assert r.found and not (int(r.status) & int(al.AllocStatus.FAILED)), kind
+        np.testing.assert_allclose(r.torque, vertex, atol=1e-3)
+    d = al.solve(jax.tree.map(jnp.asarray, prob))
+    np.testing.assert_allclose(np.asarray(d.torque), vertex, atol=1e-3)

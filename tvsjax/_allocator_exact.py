@@ -88,6 +88,18 @@ def _qp(P, q, G, h, A, b, lb, ub, solver, opts, tol=1e-7):
     return viol <= tol, x
 
 
+def _linprog(c, G, h, lb, ub, tol=1e-7):
+    """min c·x s.t. G x <= h, lb <= x <= ub with SciPy's HiGHS (exact LP), verified."""
+    from scipy.optimize import linprog
+
+    res = linprog(c, A_ub=G, b_ub=h, bounds=list(zip(lb, ub, strict=True)), method="highs")
+    if res.status != 0 or res.x is None:
+        return False, None
+    x = np.asarray(res.x, dtype=np.float64)
+    viol = max(0.0, float(np.max(lb - x)), float(np.max(x - ub)), float(np.max(G @ x - h)))
+    return viol <= tol, x
+
+
 def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
     from tvsjax.allocator import FORCE_SCALE, TORQUE_SCALE, AllocStatus
 
@@ -139,13 +151,19 @@ def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
         hs = np.array([b, -b, phi, -plo])
         ok_s, x = _qp(Ps, qs, Gs, hs, None, None, np.append(lb, 0.0), np.append(ub, _BIG),
                       lp_solver, {})
+        if not ok_s:  # degenerate optimum (a single vertex): HiGHS through SciPy, exact LP
+            ok_s, x = _linprog(qs, Gs, hs, np.append(lb, 0.0), np.append(ub, _BIG))
         if ok_s:
             target = float(a @ x[:4])
             if abs(target - b) > 1e-7:
                 status |= int(AllocStatus.YAW_RELAXED)
             ok, t = _qp(P, q, G, h, A, np.array([target]), lb, ub, solver, opts)
-            if not ok:  # the target sits on the boundary: allow a rounding-size band
-                tau = 1e-9
+            # the target sits on the boundary of the reachable range, where the equality may
+            # touch the feasible set in a single vertex: allow a band of rounding size, then
+            # wider (1e-5 scaled is ~1e-4 rad/s², far inside the 0.05 rad/s² success test)
+            for tau in (1e-9, 1e-7, 1e-5):
+                if ok:
+                    break
                 G2 = np.vstack([G, a, -a])
                 h2 = np.concatenate([h, [target + tau, -(target - tau)]])
                 ok, t = _qp(P, q, G2, h2, None, None, lb, ub, solver, opts)
