@@ -5,27 +5,34 @@ The data flow reads from the module names:
 
     steering -> kinematics -> tire -> controller -> allocator -> dynamics -> simulate -> kpis
 
-with `manoeuvres` and `driver` feeding the closed loop, and `ttc` / `synthetic` / `tirefit`
-for tire data. The names below are the public API; everything else is reachable through its
-module. Importing tvsjax never changes global JAX state (no x64, no XLA flags).
+with `manoeuvres` and `driver` feeding the closed loop, `ttc` / `synthetic` / `tirefit` for
+tire data, `tune` and `export` for tuning the controller and writing its configuration, and
+`sweep` for sensitivity studies. The names below are the public API; everything else is
+reachable through its module. Importing tvsjax never changes global JAX state (no x64, no
+XLA flags).
 """
 
-from tvsjax import (
+__version__ = "0.1.0"  # before the submodules, which read it
+
+from tvsjax import (  # noqa: E402
     allocator,
     config,
     controller,
     driver,
     dynamics,
+    export,
     kinematics,
     kpis,
     manoeuvres,
     params,
     simulate,
     steering,
+    sweep,
     synthetic,
     tire,
     tirefit,
     ttc,
+    tune,
 )
 from tvsjax._errors import UserError
 from tvsjax.allocator import AllocatorConfig, AllocStatus, build_problem, solve, solve_exact
@@ -37,8 +44,6 @@ from tvsjax.steering import SteeringParams
 from tvsjax.tire import TireParams, fx_max, load_params, save_params, tire_forces
 from tvsjax.tirefit import fit_tire
 from tvsjax.ttc import TireData, load_runs
-
-__version__ = "0.1.0"
 
 __all__ = [
     "Allocation",
@@ -62,6 +67,7 @@ __all__ = [
     "controller",
     "driver",
     "dynamics",
+    "export",
     "fit_tire",
     "fx_max",
     "kinematics",
@@ -76,9 +82,11 @@ __all__ = [
     "solve",
     "solve_exact",
     "steering",
+    "sweep",
     "synthetic",
     "tire",
     "tirefit",
     "tire_forces",
     "ttc",
+    "tune",
 ]

@@ -99,7 +99,6 @@ import re
 import socket
 import sys
 import time
-import tomllib
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -473,18 +472,7 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
     return parse_spec(load_document(path), source=os.fspath(path))
 
 
-def load_document(path: str | os.PathLike) -> dict[str, Any]:
-    """The raw TOML document of a sweep file (UserError for a missing file or bad TOML)."""
-    path = os.fspath(path)
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise UserError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: is a directory, not a TOML file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: not valid TOML: {exc}") from None
+load_document = _config.load_document  # one TOML reader for every job file
 
 
 EXAMPLE_SPEC = """\
