@@ -160,3 +160,33 @@ def test_cli_show_config_and_errors(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     assert cli.main(["tune", "--out", str(tmp_path / "empty"), "--resume"]) == 2
     assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_controller_tire_alone_fits_vehicle_data():
+    # The plant's tire is PER's fit on a road with mu_road = 2/3 (TVS_SPEC 4 decision), so the
+    # vehicle's own force samples are reproduced by that model to round-off of the integrator
+    # (~2 N); PER's Calspan fit (the start) misses them by hundreds of N.
+    from tvsjax import manoeuvres as man
+    from tvsjax import simulate as sim
+    from tvsjax import tire
+
+    ms = [
+        man.sine_steer(12.0, 60.0, freq=0.5, t_start=0.2, duration=1.5),
+        man.braking(18.0, t_brake=0.3, duration=1.5),
+    ]
+    res = sim.simulate_batch(
+        sim.stack_scenarios([sim.Scenario.default(m) for m in ms]), sim.SimConfig(duration=1.5)
+    )
+    data = tune.vehicle_tire_data(res)
+    assert len(data) > 500
+
+    def rms(p, **kw):
+        fx, fy = tire.tire_forces(p, data.fz, data.alpha, data.slip, **kw)
+        return float(
+            np.sqrt(np.mean((np.asarray(fx) - data.fx) ** 2 + (np.asarray(fy) - data.fy) ** 2))
+        )
+
+    assert rms(tire.TireParams.per22(), mu_road=2 / 3) < 5.0  # the truth reproduces the data
+    start = rms(tire.TireParams.per22())
+    fit = tune.fit_controller_tire(data, steps=300)
+    assert rms(fit.params) < min(0.1 * start, 20.0)

@@ -18,6 +18,10 @@ Each group is switched on or off in `[tune.params]`:
 | `controller_tire` | the controller's tire fit (jointly with the rest): `tire.kx_coef`, | off |
 |  | `tire.mux_coef`, `tire.muy_coef`, `tire.c_val`, `tire.r_coef` | |
 
+The controller's tire fit can also be tuned ALONE against vehicle data: `vehicle_tire_data`
+turns simulated (or logged) runs into tire samples and `fit_controller_tire` fits the model
+to them with `tvsjax.tirefit`'s gradient fit.
+
 **Transform:** every tuned value is $v = v_{PER}\,e^{\theta}$ elementwise, with the
 unconstrained $\theta$ starting at 0. Positive quantities (gains, spline values, K_u, scale
 factors, μ and stiffnesses) stay positive, negative polynomial coefficients keep their sign, a
@@ -853,6 +857,75 @@ def _reports(out_dir, spec, history, cp0, cp1, train, held, sim_config):
     axes[0, 0].legend(fontsize=7, ncol=2)
     fig.tight_layout()
     save_figure(fig, os.path.join(out_dir, "timeseries_before_after.png"), dpi=110)
+
+
+# --- the controller's tire fit alone, against vehicle data -------------------------------------
+
+
+def vehicle_tire_data(res: _sim.SimResult, *, min_speed: float = 2.0):
+    """Tire samples (`tvsjax.ttc.TireData`) from simulated (or logged) vehicle runs.
+
+    Every wheel at every controller step of every run in `res` (a `simulate_batch` result)
+    becomes one sample: normal load, slip angle, slip ratio and the tire forces, in the
+    project's conventions (TVS_SPEC 0), on the road the car drove on. Steps slower than
+    `min_speed` [m/s] (standstill-regularised slips) are dropped."""
+    from tvsjax import ttc
+
+    tr = res.trace
+    speed = np.hypot(np.asarray(tr.vx), np.asarray(tr.vy))
+    keep = np.broadcast_to((speed > min_speed)[..., None], np.shape(tr.fz)).ravel()
+    col = {
+        k: np.asarray(getattr(tr, k), dtype=np.float64).ravel()[keep]
+        for k in ("fz", "fx", "fy", "alpha", "slip")
+    }
+    n = col["fz"].size
+    z = np.zeros(n)
+    t = np.broadcast_to(np.asarray(tr.t, np.float64)[..., None], np.shape(tr.fz)).ravel()[keep]
+    info = ttc.RunInfo(
+        file="<simulated vehicle runs>",
+        tireid="plant",
+        testid="closed loop",
+        title="",
+        run_type="unknown",
+        units="SI",
+        n_rows=n,
+        n_dropped=int(keep.size - n),
+        slip_channel="SL",
+        fz_sign=1.0,
+        alpha_sign=1.0,
+        slip_sign=1.0,
+    )
+    return ttc.TireData(
+        **col,
+        camber=z,
+        time=t,
+        speed=np.repeat(speed.ravel(), 4)[keep],
+        omega=z,
+        pressure=z,
+        mx=z,
+        mz=z,
+        loaded_radius=z,
+        effective_radius=z,
+        temp_surface=z,
+        run=np.zeros(n, dtype=int),
+        runs=(info,),
+    )
+
+
+def fit_controller_tire(data, start=None, *, steps: int = 1000, progress: bool = False):
+    """Fit the controller's tire model ALONE to vehicle data (issue 5, item 2).
+
+    `data`: a `TireData` (from `vehicle_tire_data` on simulated runs, or from logged
+    vehicle data with the same columns); `start`: the starting `TireParams` (default PER22's
+    Calspan fit). Runs the global gradient fit of `tvsjax.tirefit` (optax, positive
+    transforms). The data are on the road the car drove on, so the fitted tire already carries
+    the road friction: use it with `mu_factor_y = mu_factor_x = 1`. Returns the fit result
+    (`tirefit.GradientFit`: `.params`, `.loss` per step)."""
+    from tvsjax import tirefit
+    from tvsjax.tire import TireParams
+
+    start = TireParams.per22() if start is None else start
+    return tirefit.fit_gradient(data, start, steps=steps, progress=progress)
 
 
 def dump_spec(spec: TuneSpec) -> str:
