@@ -827,7 +827,7 @@ class LocalBackend:
         self.compile_s: float | None = None
 
     def connect(self) -> None:
-        pass
+        """Nothing to connect to: the local backend runs in this process."""
 
     def describe(self) -> dict[str, Any]:
         import jax
@@ -857,7 +857,7 @@ class LocalBackend:
                 yield cid, kp, st
 
     def close(self) -> None:
-        pass
+        """Nothing to release (the compiled runner is kept for reuse)."""
 
 
 def default_cache_dir() -> str:
