@@ -141,11 +141,9 @@ NAMES = [
 ]
 
 
-def _grad_check(duration, names, per_parameter):
-    """Gradient of yaw-rate RMS w.r.t. named parameters vs central differences (float64).
-
-    With `per_parameter`, every component is checked; otherwise the directional derivative
-    along a random direction (scaled by each parameter's magnitude), which costs two runs."""
+def _grad_check(duration, names):
+    """Gradient of yaw-rate RMS w.r.t. named parameters vs central differences (float64),
+    component by component (each step scaled by the parameter's magnitude)."""
     m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=duration)
     sc = sim.Scenario.default(m)
     cfg = sim.SimConfig(duration=duration)
@@ -161,22 +159,13 @@ def _grad_check(duration, names, per_parameter):
     assert np.all(np.isfinite(np.asarray(g)))
     f = jax.jit(loss)
     scale = jnp.maximum(1.0, jnp.abs(th))
-    if per_parameter:
-        directions = [jnp.zeros(len(names)).at[i].set(1.0) for i in range(len(names))]
-    else:
-        directions = [jnp.asarray(np.random.default_rng(0).normal(size=len(names)))]
-    for v in directions:
-        h = 1e-5
-        e = h * v * scale
+    h = 1e-5
+    for i in range(len(names)):
+        e = jnp.zeros(len(names)).at[i].set(h * scale[i])
         fd = (f(th + e) - f(th - e)) / (2 * h)
-        assert float(jnp.dot(g, v * scale)) == pytest.approx(float(fd), rel=2e-3, abs=1e-9), v
+        assert float(g[i] * scale[i]) == pytest.approx(float(fd), rel=2e-3, abs=1e-9), names[i]
 
 
-def test_gradients_match_finite_differences_short(x64):
-    _grad_check(1.0, NAMES, per_parameter=False)
-
-
-@pytest.mark.slow
 def test_gradients_match_finite_differences_2000_plant_steps(x64):
     # 5 s = 334 controller periods × 6 plant substeps = 2004 plant steps
-    _grad_check(5.0, NAMES, per_parameter=True)
+    _grad_check(5.0, NAMES)
