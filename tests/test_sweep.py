@@ -270,26 +270,23 @@ SHARDED = textwrap.dedent(
     """
     import json, sys
     import jax
-    import numpy as np
     from tvsjax import sweep
     assert len(jax.devices()) == 2, jax.devices()
-    doc = json.loads(sys.argv[1])
-    out = {}
-    for x64 in (False, True):
-        doc["simulation"]["x64"] = x64
-        spec = sweep.parse_spec(doc)
-        res = {}
-        for label, devs in (("one", jax.devices()[:1]), ("sharded", jax.devices())):
-            r = sweep.run_sweep(spec, f"{sys.argv[2]}/{label}{int(x64)}", figures=False,
-                                progress=False, backend=sweep.LocalBackend(devices=devs))
-            res[label] = {k: v.tolist() for k, v in r.table.items()}
-        out[str(x64)] = res
-    print("RESULT" + json.dumps(out))
+    spec = sweep.parse_spec(json.loads(sys.argv[1]))
+    res = {}
+    for label, devs in (("one", jax.devices()[:1]), ("sharded", jax.devices())):
+        r = sweep.run_sweep(spec, f"{sys.argv[2]}/{label}", figures=False, progress=False,
+                            backend=sweep.LocalBackend(devices=devs))
+        res[label] = {k: v.tolist() for k, v in r.table.items()}
+    print("RESULT" + json.dumps(res))
     """
 )
 
 
 def test_sharded_equals_unsharded_in_subprocess(reference, tmp_path):
+    # Two host devices in a subprocess; the chunks are split over them (one chunk per device,
+    # the same single-device program on each), so the table is bit-identical to the
+    # single-device table of this process (ChunkRunner docstring: why not a partitioned one).
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
     )
@@ -303,16 +300,8 @@ def test_sharded_equals_unsharded_in_subprocess(reference, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.split("RESULT", 1)[1])
     ref = {k: np.asarray(v) for k, v in reference.table.items()}
-    for x64, rtol in (("False", 3e-3), ("True", 1e-9)):
-        one = {k: np.asarray(v) for k, v in out[x64]["one"].items()}
-        sharded = {k: np.asarray(v) for k, v in out[x64]["sharded"].items()}
-        if x64 == "False":
-            _equal_tables(one, ref)  # one device in that process: bit-identical
-        for k in ref:
-            if k in KPIS:  # rounding differences amplified by the closed loop (ChunkRunner)
-                np.testing.assert_allclose(sharded[k], one[k], rtol=rtol, err_msg=k)
-            else:
-                assert list(sharded[k]) == list(one[k]), k
+    for label in ("one", "sharded"):
+        _equal_tables({k: np.asarray(v) for k, v in out[label].items()}, ref)
 
 
 def test_ray_backend_equals_local(spec, reference, tmp_path):

@@ -576,14 +576,14 @@ class ChunkRunner:
     `run(values)` takes (m, d) parameter values (m <= `size`), pads them to `size` rows by
     repeating the last one, and returns (kpis (m, K) float64, status (m,) int64).
 
-    With several `devices` the compiled call takes one chunk PER DEVICE: its batch axis,
-    (n_devices · size) rows, is sharded over a 1-D mesh of the devices (`NamedSharding`; the
-    base scenario replicated), so every device holds exactly one chunk, the memory bound that
-    `size` sets for one device. The sharded table equals the single-device one to rounding,
-    not bit for bit: XLA emits slightly different floating-point code for the partitioned
-    program, and the closed loop amplifies last-bit differences ~1e3-1e4 times (measured:
-    <= 1e-3 relative in float32 on peak KPIs, <= 1e-11 in float64). Ray and local runs on one
-    device use the same program and are bit-identical.
+    With several `devices`, `run_group` runs one chunk PER DEVICE at the same time: each
+    device holds its chunk (`jax.sharding.SingleDeviceSharding`), so `size` bounds the memory
+    of every device, and each runs the same single-device program, compiled once per device
+    and dispatched asynchronously. **Why not one `NamedSharding`-partitioned program:** XLA
+    emits slightly different floating-point code for a partitioned program, and the closed
+    loop amplifies last-bit differences ~1e3-1e4 times (measured: up to 1e-3 relative in
+    float32 on peak KPIs); with the per-device program the multi-device table is bit-identical
+    to the single-device one (tested), as Ray's is.
     `run_group(blocks)` runs up to n_devices chunks in one call.
     """
 
@@ -610,15 +610,11 @@ class ChunkRunner:
         self.size = size
         self.compile_s: float | None = None
         self._compiled = None
-        self._sharding = None
+        self._placements = None
         if self.devices:
-            from jax.sharding import Mesh, NamedSharding, PartitionSpec
+            from jax.sharding import SingleDeviceSharding
 
-            mesh = Mesh(np.asarray(self.devices), ("batch",))
-            self._sharding = (
-                NamedSharding(mesh, PartitionSpec()),
-                NamedSharding(mesh, PartitionSpec("batch")),
-            )
+            self._placements = [SingleDeviceSharding(d) for d in self.devices]
         names_, kpis_ = self.names, self.kpis
 
         def one(base, row):
@@ -643,25 +639,28 @@ class ChunkRunner:
             base, job.sim_config, spec.names, spec.kpis, spec.chunk, devices=devices, x64=x64
         )
 
-    def _args(self, values: np.ndarray):
+    def _args(self, values: np.ndarray, device: int = 0):
         import jax
         import jax.numpy as jnp
 
         with _x64(self.x64):
             vals = jnp.asarray(values, dtype=jnp.result_type(float))
             base = self.base
-            if self._sharding is not None:
-                base = jax.device_put(base, self._sharding[0])
-                vals = jax.device_put(vals, self._sharding[1])
+            if self._placements is not None:
+                base = jax.device_put(base, self._placements[device])
+                vals = jax.device_put(vals, self._placements[device])
         return base, vals
 
     def compile(self) -> float:
-        """Compile (ahead of time) and return the compile time [s]; idempotent."""
+        """Compile (ahead of time, once per device) and return the compile time [s];
+        idempotent."""
         if self._compiled is None:
             t0 = time.perf_counter()
             with _x64(self.x64):
-                shape = (self.n_devices * self.size, len(self.names))
-                self._compiled = self._fn.lower(*self._args(np.zeros(shape))).compile()
+                zeros = np.zeros((self.size, len(self.names)))
+                self._compiled = [
+                    self._fn.lower(*self._args(zeros, i)).compile() for i in range(self.n_devices)
+                ]
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 
@@ -670,7 +669,7 @@ class ChunkRunner:
         return self.run_group([values])[0]
 
     def run_group(self, blocks: Sequence[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Up to `n_devices` chunks in one call (missing ones padded with the last)."""
+        """Up to `n_devices` chunks at once, one per device."""
         import jax
 
         if not 1 <= len(blocks) <= self.n_devices:
@@ -684,17 +683,15 @@ class ChunkRunner:
                     f"values must be (1..{self.size}, {len(self.names)}): {values.shape}"
                 )
             padded.append(values[np.minimum(np.arange(self.size), m - 1)])
-        padded += [padded[-1]] * (self.n_devices - len(padded))
         self.compile()
         with _x64(self.x64):
-            kp, st = self._compiled(*self._args(np.concatenate(padded)))
-            kp, st = jax.device_get((kp, st))
-        kp = np.asarray(kp, dtype=np.float64)
-        st = np.asarray(st, dtype=np.int64)
+            # dispatch every chunk to its device first (asynchronous), then collect
+            pending = [self._compiled[i](*self._args(v, i)) for i, v in enumerate(padded)]
+            fetched = jax.device_get(pending)
         out = []
-        for i, values in enumerate(blocks):
-            rows = slice(i * self.size, i * self.size + len(values))
-            out.append((kp[rows], st[rows]))
+        for (kp, st), values in zip(fetched, blocks, strict=True):
+            m = len(values)
+            out.append((np.asarray(kp, dtype=np.float64)[:m], np.asarray(st, dtype=np.int64)[:m]))
         return out
 
 
