@@ -240,7 +240,6 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
         cap_x = jnp.maximum(mu_x * pout.fz, 1.0)
         cap_y = jnp.maximum(mu_y * pout.fz, 1.0)
         util = safe_norm(pout.fx / cap_x, pout.fy / cap_y)
-        theta = _ctl._steering.tire_angles(pp.steering, cmd.steer_wheel)
         rec = _kpis.Trace(
             t=t + period,
             x=ps_new.x,
@@ -253,7 +252,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
             ay=ps_new.ay,
             distance=distance,
             steer_wheel=cmd.steer_wheel,
-            delta=0.5 * (theta[0] + theta[1]),
+            delta=0.5 * (pout.steer[0] + pout.steer[1]),  # the plant's front wheel angles
             r_ref=cout.r_ref,
             r_des=cout.r_des,
             torque=cout.torque,
@@ -302,9 +301,8 @@ def simulate_batch(scenarios: Scenario, config: SimConfig | None = None) -> SimR
 
 
 def decimate(trace: _kpis.Trace, k: int) -> _kpis.Trace:
-    """Every k-th controller step of a trace (the last of each group of k; time axis first,
-    or second under a batch axis is NOT supported: call it per scenario). KPIs are always
-    computed from the full-rate trace before decimation."""
+    """Every k-th controller step of ONE scenario's trace (time axis first; the last step of
+    each group of k). KPIs are always computed from the full-rate trace before decimation."""
     if k == 1:
         return trace
     return jax.tree.map(lambda a: a[k - 1 :: k], trace)

@@ -650,17 +650,26 @@ def run(
         )
     pbar.close()
     if not done:
-        raise _Interrupted(step)
+        raise Interrupted(step)
 
-    # the result: the best parameters by held-out objective (the initial ones count too)
-    obj0, _, _ = evaluate(f, init_theta(spec.names, cp0), held.scenarios, n_held, batch)
-    base_held = float(np.mean(obj0))
+    # the baseline (θ = 0) tables first: its held-out objective also decides whether the
+    # tuned parameters are kept at all (the initial ones count as a candidate)
+    tables = {}
+    zero = init_theta(spec.names, cp0)
+
+    def diff_tables(label, th):
+        for part, job, n in (("train", train, n_train), ("heldout", held, n_held)):
+            obj, kp, st = evaluate(f, th, job.scenarios, n, batch)
+            tables[f"{label}/differentiable/{part}"] = _table(job.names, obj, kp, st)
+
+    diff_tables("baseline", zero)
+    base_held = tables["baseline/differentiable/heldout"]["objective_mean"]
     if best["heldout"] is None or base_held <= best["heldout"]:
-        best_theta = init_theta(spec.names, cp0)
-        best_step = 0
+        best_theta, best_step = zero, 0
     else:
         best_theta = {k: jnp.asarray(v, dtype=theta[k].dtype) for k, v in best["theta"].items()}
         best_step = best["step"]
+    diff_tables("tuned", best_theta)
     tuned_cp = apply_theta(cp0, best_theta)
     summary = {
         "job_hash": spec.hash,
@@ -672,16 +681,10 @@ def run(
         "history": history,
         "seconds": time.perf_counter() - t_start,
     }
-    tables = {}
-    zero = init_theta(spec.names, cp0)
-    for label, th in (("baseline", zero), ("tuned", best_theta)):
-        for part, job, n in (("train", train, n_train), ("heldout", held, n_held)):
-            obj, kp, st = evaluate(f, th, job.scenarios, n, batch)
-            tables[f"{label}/differentiable/{part}"] = _table(job.names, obj, kp, st)
     if validate:
         tables.update(_validate_exact(spec, train, held, best_theta, sim_config))
-        b = np.mean(tables["baseline/exact/heldout"]["objective_mean"])
-        t = np.mean(tables["tuned/exact/heldout"]["objective_mean"])
+        b = tables["baseline/exact/heldout"]["objective_mean"]
+        t = tables["tuned/exact/heldout"]["objective_mean"]
     else:
         b = tables["baseline/differentiable/heldout"]["objective_mean"]
         t = tables["tuned/differentiable/heldout"]["objective_mean"]
@@ -732,13 +735,12 @@ def run(
     return TuneResult(best_theta, tuned_cp, cp0, summary, result)
 
 
-class _Interrupted(Exception):
+class Interrupted(Exception):
+    """`run` stopped (after `max_steps` in this call) before the job finished; resume it."""
+
     def __init__(self, step):
         super().__init__(f"stopped after step {step}; resume with --resume")
         self.step = step
-
-
-Interrupted = _Interrupted
 
 
 def _plain(a) -> Any:
