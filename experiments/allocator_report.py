@@ -24,7 +24,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tvsjax import allocator as al  # noqa: E402
-from tvsjax._allocator_cases import (  # noqa: E402
+from tvsjax._io import save_figure, write_json  # noqa: E402
+from tvsjax.allocation.cases import (  # noqa: E402
     C_T2F,
     CATEGORIES,
     ETA_M,
@@ -34,7 +35,6 @@ from tvsjax._allocator_cases import (  # noqa: E402
     random_inputs,
     sequence_inputs,
 )
-from tvsjax._io import save_figure, write_json  # noqa: E402
 
 NOMINAL_FORCE = float(np.sum(C_T2F) * 25.0)  # 3200 N: all four motors at 25 N·m
 SOLVE = jax.jit(jax.vmap(al.solve, in_axes=(0, None)))  # one compile per (shape, dtype)

@@ -17,7 +17,7 @@ import pytest
 from jax.test_util import check_grads
 
 from tvsjax import allocator as al
-from tvsjax._allocator_cases import C_T2F, ETA_M, P_BATT, P_REGEN, J, arms, random_inputs
+from tvsjax.allocation.cases import C_T2F, ETA_M, P_BATT, P_REGEN, J, arms, random_inputs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -218,7 +218,7 @@ def test_against_exact_lp_float32(set32):
 
 
 def al_cases_categories():
-    from tvsjax._allocator_cases import CATEGORIES
+    from tvsjax.allocation.cases import CATEGORIES
 
     return CATEGORIES
 

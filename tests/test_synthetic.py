@@ -14,7 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from tvsjax import UserError, synthetic, ttc
+from tvsjax import UserError
+from tvsjax.tiredata import synthetic, ttc
 
 LOADS = np.array([200.0, 450.0, 700.0, 900.0, 1100.0])
 

@@ -17,8 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tvsjax import UserError, synthetic, tire, tirefit, ttc
+from tvsjax import UserError, tire
 from tvsjax.tire import TireParams
+from tvsjax.tiredata import fit as tirefit
+from tvsjax.tiredata import synthetic, ttc
 
 # the truth without ply-steer/conicity offsets: PER's |F| vs |slip| slopes are then unbiased
 SYM_TRUTH = dataclasses.replace(

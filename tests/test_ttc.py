@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from tvsjax import UserError, synthetic, ttc
+from tvsjax import UserError
+from tvsjax.tiredata import synthetic, ttc
 
 HEADER_NAMES = "ET\tV\tN\tSA\tIA\tP\tFX\tFY\tFZ\tMZ\tTSTC\tSL"
 SI_UNITS = "s\tkph\trpm\tdeg\tdeg\tkPa\tN\tN\tN\tN-m\tdegC\tnone"

@@ -12,9 +12,7 @@ reachable through its module. Importing tvsjax never changes global JAX state (n
 XLA flags).
 """
 
-__version__ = "0.1.0"  # before the submodules, which read it
-
-from tvsjax import (  # noqa: E402
+from tvsjax import (
     allocator,
     config,
     controller,
@@ -28,13 +26,11 @@ from tvsjax import (  # noqa: E402
     simulate,
     steering,
     sweep,
-    synthetic,
     tire,
-    tirefit,
-    ttc,
     tune,
 )
 from tvsjax._errors import UserError
+from tvsjax._version import __version__
 from tvsjax.allocator import AllocatorConfig, AllocStatus, build_problem, solve, solve_exact
 from tvsjax.controller import Allocation, ControllerParams
 from tvsjax.dynamics import PlantParams, PlantState
@@ -42,8 +38,10 @@ from tvsjax.kinematics import Geometry
 from tvsjax.simulate import Scenario, SimConfig, Status, simulate_batch
 from tvsjax.steering import SteeringParams
 from tvsjax.tire import TireParams, fx_max, load_params, save_params, tire_forces
-from tvsjax.tirefit import fit_tire
-from tvsjax.ttc import TireData, load_runs
+from tvsjax.tiredata import fit as tirefit
+from tvsjax.tiredata import synthetic, ttc
+from tvsjax.tiredata.fit import fit_tire
+from tvsjax.tiredata.ttc import TireData, load_runs
 
 __all__ = [
     "Allocation",

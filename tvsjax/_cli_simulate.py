@@ -425,9 +425,9 @@ def write_run_dir(out: Path, cfg, run: dict[str, Any], *, max_figures: int = 20,
     import jax
     from tqdm.auto import tqdm
 
-    from tvsjax import __version__
     from tvsjax import config as _cfg
     from tvsjax._io import write_json, write_text
+    from tvsjax._version import __version__
     from tvsjax.kpis import KPI_UNITS
 
     check_out_dir(out, force)

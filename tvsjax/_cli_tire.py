@@ -104,7 +104,7 @@ def _check_out(out: Path) -> None:
 
 
 def _synth(args) -> int:
-    from tvsjax import synthetic
+    from tvsjax.tiredata import synthetic
 
     _check_out(args.out)
     if not args.noise >= 0:
@@ -127,8 +127,10 @@ def _synth(args) -> int:
 
 
 def _fit(args) -> int:
-    from tvsjax import tire, tirefit, ttc
+    from tvsjax import tire
     from tvsjax._io import save_figure, write_json
+    from tvsjax.tiredata import fit as tirefit
+    from tvsjax.tiredata import ttc
 
     _check_out(args.out)
     if args.steps < 0:
@@ -179,7 +181,8 @@ def fit_figures(fit, data) -> dict:
     """Figures of a `TireFit` against its data: {file name: matplotlib Figure}."""
     import matplotlib.pyplot as plt
 
-    from tvsjax import tire, tirefit
+    from tvsjax import tire
+    from tvsjax.tiredata import fit as tirefit
 
     figs = {}
     centers = np.array(fit.report["load_bins"], dtype=float)

@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
             "controller. Every command writes its results into a run directory."
         ),
     )
-    from tvsjax import __version__
+    from tvsjax._version import __version__
 
     parser.add_argument("--version", action="version", version=f"tvsjax {__version__}")
     parser.add_argument(

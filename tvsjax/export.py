@@ -416,7 +416,7 @@ def load_result(run_dir: str | os.PathLike) -> dict:
 def provenance_from_result(result: Mapping[str, Any], run_dir: str | os.PathLike | None = None):
     """The provenance block every export carries: the run's provenance, objective and verdict,
     the source run directory and the export's own tvsjax version and date."""
-    from tvsjax import __version__
+    from tvsjax._version import __version__
 
     prov = dict(result.get("provenance", {}))
     out = {

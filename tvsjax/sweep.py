@@ -1100,7 +1100,7 @@ def _prepare_dir(out: Path, spec: SweepSpec, resume: bool, fmt: str) -> tuple[st
 
 
 def _write_manifest(out: Path, spec: SweepSpec, fmt: str, done: set[int], created: str) -> None:
-    from tvsjax import __version__
+    from tvsjax._version import __version__
 
     write_json(
         out / "manifest.json",
@@ -1218,7 +1218,7 @@ def run_sweep(
 def _summary(spec, backend, table_name, counts, fig_files, timing) -> dict[str, Any]:
     import jax
 
-    from tvsjax import __version__
+    from tvsjax._version import __version__
 
     return {
         "tvsjax_version": __version__,

@@ -20,7 +20,7 @@ Each group is switched on or off in `[tune.params]`:
 
 The controller's tire fit can also be tuned ALONE against vehicle data: `vehicle_tire_data`
 turns simulated (or logged) runs into tire samples and `fit_controller_tire` fits the model
-to them with `tvsjax.tirefit`'s gradient fit.
+to them with `tvsjax.tiredata.fit`'s gradient fit.
 
 **Transform:** every tuned value is $v = v_{PER}\,e^{\theta}$ elementwise, with the
 unconstrained $\theta$ starting at 0. Positive quantities (gains, spline values, K_u, scale
@@ -85,13 +85,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from tvsjax import __version__
 from tvsjax import config as _config
 from tvsjax import manoeuvres as _man
 from tvsjax import params as _params
 from tvsjax import simulate as _sim
 from tvsjax._errors import UserError
 from tvsjax._io import write_json, write_text
+from tvsjax._version import __version__
 from tvsjax.controller import Allocation, ControllerParams
 
 GROUPS: dict[str, tuple[str, ...]] = {
@@ -865,13 +865,13 @@ def _reports(out_dir, spec, history, cp0, cp1, train, held, sim_config):
 
 
 def vehicle_tire_data(res: _sim.SimResult, *, min_speed: float = 2.0):
-    """Tire samples (`tvsjax.ttc.TireData`) from simulated (or logged) vehicle runs.
+    """Tire samples (`tvsjax.tiredata.ttc.TireData`) from simulated (or logged) vehicle runs.
 
     Every wheel at every controller step of every run in `res` (a `simulate_batch` result)
     becomes one sample: normal load, slip angle, slip ratio and the tire forces, in the
     project's conventions (TVS_SPEC 0), on the road the car drove on. Steps slower than
     `min_speed` [m/s] (standstill-regularised slips) are dropped."""
-    from tvsjax import ttc
+    from tvsjax.tiredata import ttc
 
     tr = res.trace
     speed = np.hypot(np.asarray(tr.vx), np.asarray(tr.vy))
@@ -919,12 +919,12 @@ def fit_controller_tire(data, start=None, *, steps: int = 1000, progress: bool =
 
     `data`: a `TireData` (from `vehicle_tire_data` on simulated runs, or from logged
     vehicle data with the same columns); `start`: the starting `TireParams` (default PER22's
-    Calspan fit). Runs the global gradient fit of `tvsjax.tirefit` (optax, positive
+    Calspan fit). Runs the global gradient fit of `tvsjax.tiredata.fit` (optax, positive
     transforms). The data are on the road the car drove on, so the fitted tire already carries
     the road friction: use it with `mu_factor_y = mu_factor_x = 1`. Returns the fit result
     (`tirefit.GradientFit`: `.params`, `.loss` per step)."""
-    from tvsjax import tirefit
     from tvsjax.tire import TireParams
+    from tvsjax.tiredata import fit as tirefit
 
     start = TireParams.per22() if start is None else start
     return tirefit.fit_gradient(data, start, steps=steps, progress=progress)

@@ -65,7 +65,7 @@ _LBF = 4.4482216152605  # N per lbf
 _IN = 0.0254  # m per inch
 
 # (scale, offset): SI = scale * value + offset
-_UNITS: dict[str, dict[str, tuple[float, float]]] = {
+UNITS: dict[str, dict[str, tuple[float, float]]] = {
     "time": {"s": (1.0, 0.0), "sec": (1.0, 0.0), "ms": (1e-3, 0.0)},
     "speed": {
         "kph": (1 / 3.6, 0.0),
@@ -189,7 +189,7 @@ def _normalise_unit(u: str) -> str:
 
 def _unit_factor(path: Path, channel: str, unit: str) -> tuple[float, float]:
     kind = _CHANNELS[channel][0]
-    table = _UNITS[kind]
+    table = UNITS[kind]
     key = _normalise_unit(unit)
     if key not in table:
         key2 = key.replace(" ", "")

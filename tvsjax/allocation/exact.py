@@ -22,6 +22,16 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from tvsjax.allocation.problem import (
+    FORCE_SCALE,
+    TORQUE_SCALE,
+    AllocationProblem,
+    AllocationResult,
+    AllocatorConfig,
+    AllocStatus,
+)
+from tvsjax.allocation.solver import yaw_range
+
 _LP_SOLVERS = ("daqp", "highs", "clarabel", "piqp", "proxqp", "osqp")
 _BIG = 1e6
 
@@ -52,7 +62,6 @@ class ExactResult(NamedTuple):
 
 
 def _np_leaves(problems):
-    from tvsjax.allocator import AllocationProblem
 
     f = {k: np.asarray(getattr(problems, k), dtype=np.float64)
          for k in AllocationProblem.__dataclass_fields__}
@@ -101,7 +110,6 @@ def _linprog(c, G, h, lb, ub, tol=1e-7):
 
 
 def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
-    from tvsjax.allocator import FORCE_SCALE, TORQUE_SCALE, AllocStatus
 
     ts = TORQUE_SCALE
     g = {k: v[i] for k, v in f.items()}
@@ -212,7 +220,6 @@ def solve_exact(
     jit see `exact_callback`. LP optima are often not unique: compare LP solutions by
     objective, residuals and achieved force / yaw acceleration, not by torques.
     """
-    from tvsjax.allocator import AllocatorConfig
 
     if kind not in ("lp", "qp"):
         raise ValueError(f"kind must be 'lp' or 'qp', got {kind!r}")
@@ -239,7 +246,6 @@ def solve_exact(
     t0 = time.perf_counter()
     for i in range(n):
         if not all(np.all(np.isfinite(v[i])) for v in f.values()):
-            from tvsjax.allocator import AllocStatus
 
             out_s[i] = int(AllocStatus.INVALID_INPUT)
             continue
@@ -271,8 +277,6 @@ def exact_callback(problem, *, kind: Literal["lp", "qp"] = "lp", solver: str = "
     """
     import jax
     import jax.numpy as jnp
-
-    from tvsjax.allocator import AllocationProblem, AllocationResult, AllocStatus, yaw_range
 
     names = list(AllocationProblem.__dataclass_fields__)
     leaves = [jnp.asarray(getattr(problem, k)) for k in names]

@@ -32,7 +32,7 @@ r"""Fitting the Radt/Milliken tire model (`tvsjax.tire`) to Calspan/TTC data, tw
 3. `force_errors` / `fit_report`: RMS and max force error per load bin and overall for both
    methods, JSON-able.
 
-Data conventions are those of `tvsjax.ttc` (F_z > 0 in compression, α > 0 gives F_y > 0,
+Data conventions are those of `tvsjax.tiredata.ttc` (F_z > 0 in compression, α > 0 gives F_y > 0,
 SAE slip ratio), which are the model's (TVS_SPEC 0): the fit is signed, not on magnitudes.
 """
 
@@ -51,7 +51,7 @@ import numpy as np
 from tvsjax import tire
 from tvsjax._errors import UserError
 from tvsjax.tire import TireParams
-from tvsjax.ttc import TireData
+from tvsjax.tiredata.ttc import TireData
 
 BIN_TOL = 0.025
 """Half-width of a load bin, relative to its centre (PER: ±2.5 %)."""
@@ -418,7 +418,7 @@ def fit_gradient(
     """Global weighted least-squares fit of all coefficients by Adam (module docstring).
 
     Args:
-        data: the samples (`tvsjax.ttc.TireData`).
+        data: the samples (`tvsjax.tiredata.ttc.TireData`).
         start: starting parameters (the binned fit); its knot loads are kept.
         steps: optimiser steps; learning_rate: peak Adam step (on log-parameters).
         weights: per-sample weights (default 1); mask: samples used (default: loaded samples

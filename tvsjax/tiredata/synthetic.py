@@ -2,7 +2,7 @@ r"""Synthetic Calspan/TTC-like tire test runs from a known "truth" tire.
 
 TTC data cannot be redistributed, so tests and examples use runs generated here, written in
 the real file formats (`.dat` and `.mat`, SI or USCS units, TVS_SPEC 8) and read back through
-`tvsjax.ttc` like real data.
+`tvsjax.tiredata.ttc` like real data.
 
 **Truth tire.** `TruthTire` is a Pacejka Magic Formula with combined slip, in the form of
 MF 5.2 (Pacejka, *Tire and Vehicle Dynamics*, 2nd ed., 2006, sec. 4.3.2: pure slip, eqs.
@@ -38,7 +38,7 @@ import numpy as np
 
 from tvsjax._errors import UserError
 from tvsjax._io import atomic_write, write_json
-from tvsjax.ttc import _UNITS
+from tvsjax.tiredata.ttc import UNITS
 
 FS = 100.0
 """Sampling rate of the synthetic runs [Hz] (Calspan TTC rate)."""
@@ -373,7 +373,7 @@ def _to_file_units(channels: dict[str, np.ndarray], units: str) -> tuple[list, l
         if name not in channels:
             continue
         u = table[name]
-        scale, offset = _UNITS[_KIND[name]][u.lower()]
+        scale, offset = UNITS[_KIND[name]][u.lower()]
         cols.append((np.asarray(channels[name], dtype=float) - offset) / scale)
         names.append(name)
         unit_list.append(u)
@@ -493,7 +493,7 @@ def generate(
     write_json(
         out / "truth.json",
         {
-            "model": "Magic Formula 5.2-style combined slip (tvsjax.synthetic.TruthTire)",
+            "model": "Magic Formula 5.2-style combined slip (tvsjax.tiredata.synthetic.TruthTire)",
             "seed": seed,
             "size": size,
             "noise": noise,

@@ -1,0 +1,374 @@
+"""The differentiable allocator: exact, fixed-work solution of the regularised problem of
+TVS_SPEC 7 in closed form (levels 0-2) and by active-set candidates with a differentiated Newton
+step (level 3). The method is described on the public face, `tvsjax.allocator`.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from tvsjax.allocation.problem import (
+    FORCE_SCALE,
+    TORQUE_SCALE,
+    AllocationProblem,
+    AllocationResult,
+    AllocatorConfig,
+    AllocStatus,
+)
+
+__all__ = ["solve", "yaw_range"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed-form pieces (scaled units): levels 0-2.
+
+
+def _resolve_bounds(lb, ub):
+    """Level 0: where lb > ub, fix the torque to clip(0, ub, lb) (nearest zero)."""
+    conflict = lb > ub
+    mid = jnp.clip(jnp.zeros_like(lb), ub, lb)
+    return jnp.where(conflict, mid, lb), jnp.where(conflict, mid, ub), jnp.any(conflict)
+
+
+def _power_range(p, lb, ub):
+    """Range of p·t over the box (separable, exact)."""
+    return jnp.sum(jnp.minimum(p * lb, p * ub)), jnp.sum(jnp.maximum(p * lb, p * ub))
+
+
+def _rtol(dtype) -> float:
+    """Relative rounding tolerance of the working precision (16 ulp)."""
+    return 16.0 * float(jnp.finfo(dtype).eps)
+
+
+def _knapsack_max(a, p, lb, ub, plo, phi):
+    """max a·t subject to lb ≤ t ≤ ub, plo ≤ p·t ≤ phi (assumed non-empty). Exact.
+
+    Dual: min over μ of g(μ) = Σ max((a−μp)·lb, (a−μp)·ub) + max(μ·plo, μ·phi), convex and
+    piecewise linear with kinks at μ = 0 and μ = a_k/p_k, so the minimum is at one of these
+    five points. g at the kink of motor k is evaluated in the primal form
+    Σ_{i≠k} a_i t_i + (a_k/p_k)(P − Σ_{i≠k} p_i t_i) (same value, no cancellation of large
+    terms when p_k is small), whose derivative is also the derivative of the optimal value.
+
+    Returns (value, fixed, t_fixed): the motors whose reduced cost a_i − μ*p_i is not zero
+    (to the working precision) take the value t_fixed on EVERY maximiser (the optimal face).
+    """
+    nz = p != 0
+    mu = jnp.where(nz, a / jnp.where(nz, p, 1.0), 0.0)  # (4,) kink of each motor
+    r = a[None, :] - mu[:, None] * p[None, :]  # (k, i) reduced costs at kink k
+    eye = jnp.eye(4, dtype=bool)
+    r = jnp.where(eye, 0.0, r)  # motor k itself is the partial one
+    ti = jnp.where(r > 0, ub[None, :], lb[None, :])
+    ti = jnp.where(eye, 0.0, ti)
+    big_p = jnp.where(mu > 0, phi, plo)
+    v_k = jnp.sum(a[None, :] * ti, axis=1) + mu * (big_p - jnp.sum(p[None, :] * ti, axis=1))
+    g0 = jnp.sum(jnp.maximum(a * lb, a * ub))
+    v_k = jnp.where(nz, v_k, g0)
+    vals = jnp.concatenate([g0[None], v_k])
+    rr = jnp.concatenate([a[None, :], r], axis=0)  # (5, 4)
+    k = jnp.argmin(vals)
+    mus = jnp.concatenate([jnp.zeros((1,), a.dtype), mu])
+    r_sel = rr[k]
+    tol = _rtol(a.dtype) * 8.0 * (1.0 + jnp.abs(mus[k])) * (1.0 + jnp.max(jnp.abs(a)))
+    fixed = jax.lax.stop_gradient(jnp.abs(r_sel) > tol)
+    return jnp.min(vals), fixed, jnp.where(r_sel > 0, ub, lb)
+
+
+def _yaw_range_scaled(a, p, lb, ub, plo, phi):
+    amax, fix_hi, t_hi = _knapsack_max(a, p, lb, ub, plo, phi)
+    amin, fix_lo, t_lo = _knapsack_max(-a, p, lb, ub, plo, phi)
+    amin = -amin
+    bad = amin > amax  # rounding only
+    mid = 0.5 * (amin + amax)
+    return (jnp.where(bad, mid, amin), jnp.where(bad, mid, amax), (fix_lo, t_lo),
+            (fix_hi, t_hi))
+
+
+# ---------------------------------------------------------------------------------------------
+# Level 3: the regularised problem.
+
+
+def _patterns():
+    """Active sets with ≥ 2 free torques: (free mask, at-upper mask) as float arrays (33, 4)."""
+    free, upper = [], []
+    for nfree in (2, 3, 4):
+        for fset in itertools.combinations(range(4), nfree):
+            rest = [i for i in range(4) if i not in fset]
+            for ups in itertools.product((0.0, 1.0), repeat=len(rest)):
+                f = np.zeros(4)
+                u = np.zeros(4)
+                f[list(fset)] = 1.0
+                for i, up in zip(rest, ups, strict=True):
+                    u[i] = up
+                free.append(f)
+                upper.append(u)
+    return np.array(free), np.array(upper)
+
+
+_FREE, _UPPER = _patterns()
+
+
+def _solve2(h11, h12, h22, r1, r2):
+    """Least-squares solution of the symmetric PSD 2×2 system [[h11,h12],[h12,h22]] x = r.
+
+    Regular: Cramer's rule. Near-singular (det ≤ 1e-6·trace², float32-safe): the rank-1
+    pseudo-inverse H/trace². Zero matrix: x = 0. Double-where throughout (finite gradients).
+    """
+    det = h11 * h22 - h12 * h12
+    tr = h11 + h22
+    tr2 = tr * tr
+    regular = det > 1e-6 * tr2
+    sdet = jnp.where(regular, det, 1.0)
+    x1 = (h22 * r1 - h12 * r2) / sdet
+    x2 = (h11 * r2 - h12 * r1) / sdet
+    pos = tr2 > 0
+    str2 = jnp.where(pos, tr2, 1.0)
+    y1 = jnp.where(pos, (h11 * r1 + h12 * r2) / str2, 0.0)
+    y2 = jnp.where(pos, (h12 * r1 + h22 * r2) / str2, 0.0)
+    return jnp.where(regular, x1, y1), jnp.where(regular, x2, y2)
+
+
+def _t_of(lam_y, lam_p, tref, c, a, p, eps, lb, ub):
+    v = tref + (c + lam_y * a + lam_p * p) / eps
+    return jnp.clip(v, lb, ub), v
+
+
+def _stage_a(tref, c, a, eps, lb, ub, b):
+    """Exact ν with μ = 0: a·t(ν) = b, t(ν) = clip(tref + (c + ν a)/ε). Piecewise linear."""
+    nz = a != 0
+    sa = jnp.where(nz, a, 1.0)
+    bps = jnp.concatenate([(eps * (lb - tref) - c) / sa, (eps * (ub - tref) - c) / sa])
+    bps = jnp.where(jnp.concatenate([nz, nz]), bps, 0.0)  # (8,)
+    tk = jnp.clip(tref[None, :] + (c[None, :] + bps[:, None] * a[None, :]) / eps, lb, ub)
+    phi = tk @ a  # (8,) nondecreasing in ν
+    below = phi <= b
+    above = phi >= b
+    inf = jnp.asarray(jnp.inf, a.dtype)
+    nu_lo = jnp.max(jnp.where(below, bps, -inf))
+    nu_hi = jnp.min(jnp.where(above, bps, inf))
+    nu_min = jnp.min(bps)
+    nu_max = jnp.max(bps)
+    has_lo = jnp.any(below)
+    has_hi = jnp.any(above)
+    nu_lo = jnp.where(has_lo, nu_lo, nu_min)
+    nu_hi = jnp.where(has_hi, nu_hi, nu_max)
+    phi_lo = jnp.max(jnp.where(below, phi, -inf))
+    phi_hi = jnp.min(jnp.where(above, phi, inf))
+    phi_lo = jnp.where(has_lo, phi_lo, b)
+    phi_hi = jnp.where(has_hi, phi_hi, b)
+    dphi = phi_hi - phi_lo
+    ok = dphi > 0
+    frac = jnp.where(ok, (b - phi_lo) / jnp.where(ok, dphi, 1.0), 0.0)
+    return nu_lo + jnp.clip(frac, 0.0, 1.0) * (nu_hi - nu_lo)
+
+
+def _stage_b(tref, c, a, p, eps, lb, ub, b, pw, nu_a):
+    """Yaw and power both as equalities (a·t = b, p·t = pw): best of the 33 active sets with
+    ≥ 2 free torques and of stage A's point (ν_A, 0), by constraint residual.
+
+    Each active set's 2×2 system is solved for the increment from (ν_A, 0), whose unclipped
+    torques v0 are O(1) near the solution (no cancellation of the O(1/ε) terms c/ε, ν a/ε).
+    """
+    F = jnp.asarray(_FREE, a.dtype)
+    U = jnp.asarray(_UPPER, a.dtype)
+    v0 = tref + (c + nu_a * a) / eps
+    tb = (1.0 - F) * (U * ub + (1.0 - U) * lb)  # bound values of the non-free motors
+    tfix = tb + F * v0
+    h11 = (F @ (a * a)) / eps
+    h12 = (F @ (a * p)) / eps
+    h22 = (F @ (p * p)) / eps
+    r1 = b - tfix @ a
+    r2 = pw - tfix @ p
+    dy, dp = _solve2(h11, h12, h22, r1, r2)
+    # One step of iterative refinement per active set: the residual of the assembled
+    # (unclipped) torques is O(1)-accurate, which matters when yaw and power rows are nearly
+    # parallel on the free motors (ill-conditioned 2×2).
+    tpat = tfix + F * (dy[:, None] * a + dp[:, None] * p) / eps
+    ey, ep = _solve2(h11, h12, h22, b - tpat @ a, pw - tpat @ p)
+    dy = dy + ey
+    dp = dp + ep
+    dy = jnp.concatenate([jnp.zeros((1,), a.dtype), dy])
+    dp = jnp.concatenate([jnp.zeros((1,), a.dtype), dp])
+    t = jnp.clip(v0[None, :] + (dy[:, None] * a + dp[:, None] * p) / eps, lb, ub)
+    res = jnp.abs(t @ a - b) + jnp.abs(t @ p - pw)
+    k = jnp.argmin(res)
+    return nu_a + dy[k], dp[k]
+
+
+def _newton(lam_y, lam_p, pow_active, tref, c, a, p, eps, lb, ub, b, pw):
+    """One dual Newton step at the active set of (ν, μ); μ is held at 0 when power inactive."""
+    t, v = _t_of(lam_y, lam_p, tref, c, a, p, eps, lb, ub)
+    free = jax.lax.stop_gradient(((v > lb) & (v < ub)).astype(a.dtype))
+    act = pow_active.astype(a.dtype)
+    h11 = jnp.sum(free * a * a) / eps
+    h12 = act * jnp.sum(free * a * p) / eps
+    h22 = act * jnp.sum(free * p * p) / eps + (1.0 - act)
+    r1 = b - jnp.dot(a, t)
+    r2 = act * (pw - jnp.dot(p, t))
+    dy, dp = _solve2(h11, h12, h22, r1, r2)
+    return lam_y + dy, act * (lam_p + dp)
+
+
+class _Scaled(eqx.Module):
+    lb: Array
+    ub: Array
+    c: Array
+    a: Array
+    b: Array
+    p: Array
+    plo: Array
+    phi: Array
+    tref: Array
+    ya: Array  # yaw row scale, rad/s² per unit of scaled a·t
+    pa: Array  # power row scale, W per unit of scaled p·t
+
+
+def _scale(prob: AllocationProblem, prev_mix) -> _Scaled:
+    ts = TORQUE_SCALE
+    ya = jax.lax.stop_gradient(jnp.max(jnp.abs(prob.a_eq)) * ts)
+    ya = jnp.where(ya > 0, ya, 1.0)
+    pa = jax.lax.stop_gradient(jnp.max(jnp.abs(prob.p_coef)) * ts)
+    pa = jnp.where(pa > 0, pa, 1.0)
+    return _Scaled(
+        lb=prob.lb / ts, ub=prob.ub / ts,
+        c=prob.direction * prob.c_t2f * (ts / FORCE_SCALE),
+        a=prob.a_eq * (ts / ya), b=prob.b_eq / ya,
+        p=prob.p_coef * (ts / pa), plo=prob.p_lo / pa, phi=prob.p_hi / pa,
+        tref=prev_mix * prob.t_prev / ts, ya=ya, pa=pa,
+    )
+
+
+def _levels(s: _Scaled, relax_tol):
+    """Levels 0-2 (scaled): resolved box, power interval, yaw range, clipped target, flags.
+
+    Lexicographic: when a level's target lies outside what the levels above allow, the next
+    level works on the optimal FACE of that level (the motors whose value is the same on every
+    optimum are fixed there), so that level 3 never sees a degenerate feasible set.
+    """
+    lb, ub, conflict = _resolve_bounds(s.lb, s.ub)
+    p = s.p
+    rlo, rhi = _power_range(p, lb, ub)
+    empty = s.plo > s.phi
+    mid = 0.5 * (s.plo + s.phi)
+    plo_in = jnp.where(empty, mid, s.plo)
+    phi_in = jnp.where(empty, mid, s.phi)
+    plo = jnp.clip(plo_in, rlo, rhi)
+    phi = jnp.clip(phi_in, rlo, rhi)
+    pow_relaxed = empty | (plo_in > rhi + relax_tol) | (phi_in < rlo - relax_tol)
+    # Level-1 face: power held at the box maximum (minimum) fixes every motor with p_i != 0.
+    at_hi = jax.lax.stop_gradient(plo_in >= rhi)
+    at_lo = jax.lax.stop_gradient(phi_in <= rlo)
+    pnz = p != 0
+    t_phi = jnp.where(p > 0, ub, lb)
+    t_plo = jnp.where(p > 0, lb, ub)
+    lb = jnp.where(at_hi & pnz, t_phi, jnp.where(at_lo & pnz, t_plo, lb))
+    ub = jnp.where(at_hi & pnz, t_phi, jnp.where(at_lo & pnz, t_plo, ub))
+    amin, amax, (fix_lo, t_lo), (fix_hi, t_hi) = _yaw_range_scaled(s.a, p, lb, ub, plo, phi)
+    b = jnp.clip(s.b, amin, amax)
+    yaw_relaxed = jnp.abs(b - s.b) > relax_tol
+    # Level-2 face: yaw held at a_max (a_min) fixes the motors with non-zero reduced cost.
+    y_hi = jax.lax.stop_gradient(s.b >= amax)
+    y_lo = jax.lax.stop_gradient(s.b <= amin) & ~y_hi
+    fh = y_hi & fix_hi
+    fl = y_lo & fix_lo
+    lb = jnp.where(fh, t_hi, jnp.where(fl, t_lo, lb))
+    ub = jnp.where(fh, t_hi, jnp.where(fl, t_lo, ub))
+    status = (
+        jnp.where(yaw_relaxed, int(AllocStatus.YAW_RELAXED), 0)
+        | jnp.where(pow_relaxed, int(AllocStatus.POWER_RELAXED), 0)
+        | jnp.where(conflict, int(AllocStatus.BOUNDS_CONFLICT), 0)
+    )
+    return lb, ub, plo, phi, amin, amax, b, status
+
+
+def _safe_problem(prob: AllocationProblem):
+    leaves = jax.tree_util.tree_leaves(prob)
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    benign = AllocationProblem(
+        lb=jnp.zeros(4), ub=jnp.zeros(4), c_t2f=jnp.ones(4), direction=jnp.ones(()),
+        a_eq=jnp.ones(4), b_eq=jnp.zeros(()), yaw_offset=jnp.zeros(()), p_coef=jnp.ones(4),
+        p_lo=-jnp.ones(()), p_hi=jnp.ones(()), t_prev=jnp.zeros(4),
+    )
+    safe = jax.tree_util.tree_map(
+        lambda x, y: jnp.where(ok, x, jnp.asarray(y, x.dtype)), prob, benign
+    )
+    return safe, ok
+
+
+def yaw_range(problem: AllocationProblem) -> Array:
+    """[a_min, a_max] (2,), rad/s²: yaw accelerations reachable under bounds and power.
+
+    The achieved a_ach = A_eq·T + Σ y_i F_yi/J over {lb ≤ T ≤ ub (level 0 resolved),
+    T·ω_m/η_m in the (level-1 resolved) power interval}: TVS_SPEC 6's a⁻/a⁺ with the power
+    limit included (a legitimate tightening the spec allows). Exact, closed form.
+    """
+    s = _scale(problem, 0.0)
+    _, _, _, _, amin, amax, _, _ = _levels(s, 0.0)
+    return jnp.stack([amin, amax]) * s.ya + problem.yaw_offset
+
+
+def solve(problem: AllocationProblem, config: AllocatorConfig | None = None) -> AllocationResult:
+    """The differentiable allocator (module docstring; TVS_SPEC 7, issue 3 item 3).
+
+    Solves, for one vehicle, the lexicographic problem of the module docstring with the
+    regularised force objective at level 3. jit/vmap compatible, fixed work, gradients with
+    respect to every field of `problem` and to `config.weight`/`config.prev_mix`. The
+    torques always satisfy the (level-0 resolved) bounds exactly; yaw and power hold to the
+    working precision. `config` defaults to `AllocatorConfig()`.
+    """
+    if config is None:
+        config = AllocatorConfig()
+    prob, ok_in = _safe_problem(problem)
+    dt = prob.lb.dtype
+    eps = jnp.asarray(config.weight, dt)
+    s = _scale(prob, jnp.asarray(config.prev_mix, dt))
+    lb, ub, plo, phi, amin, amax, b, status = _levels(s, config.relax_tol)
+    tref, c, a, p = s.tref, s.c, s.a, s.p
+
+    # Stages A and B only locate the active set; they are not differentiated.
+    sg = jax.lax.stop_gradient
+    g = [sg(x) for x in (tref, c, a, p, eps, lb, ub, b, plo, phi)]
+    tref_, c_, a_, p_, eps_, lb_, ub_, b_, plo_, phi_ = g
+    nu_a = _stage_a(tref_, c_, a_, eps_, lb_, ub_, b_)
+    t_a, _ = _t_of(nu_a, 0.0, tref_, c_, a_, p_, eps_, lb_, ub_)
+    w_a = jnp.dot(p_, t_a)
+    ptol = _rtol(dt) * (1.0 + jnp.sum(jnp.abs(p_ * t_a)))
+    pow_active = (w_a > phi_ + ptol) | (w_a < plo_ - ptol)
+    pw_ = jnp.clip(w_a, plo_, phi_)
+    nu_b, mu_b = _stage_b(tref_, c_, a_, p_, eps_, lb_, ub_, b_, pw_, nu_a)
+    lam_y = jnp.where(pow_active, nu_b, nu_a)
+    lam_p = jnp.where(pow_active, mu_b, 0.0)
+    for _ in range(config.refine_steps - 1):
+        lam_y, lam_p = _newton(lam_y, lam_p, pow_active, tref_, c_, a_, p_, eps_, lb_, ub_,
+                               b_, pw_)
+    # The differentiated step: implicit differentiation at the identified active set. The power
+    # target is the active bound (differentiable), selected by the non-differentiated test.
+    pw = jnp.where(w_a > phi_, phi, jnp.where(w_a < plo_, plo, pw_))
+    lam_y, lam_p = _newton(sg(lam_y), sg(lam_p), pow_active, tref, c, a, p, eps, lb, ub, b, pw)
+    t, _ = _t_of(lam_y, lam_p, tref, c, a, p, eps, lb, ub)
+
+    yaw_res = jnp.dot(a, t) - b
+    pw_t = jnp.dot(p, t)
+    pow_viol = jnp.maximum(pw_t - phi, 0.0) + jnp.maximum(plo - pw_t, 0.0)
+    finite = jnp.all(jnp.isfinite(t))
+    converged = (jnp.abs(yaw_res) <= config.tol) & (pow_viol <= config.tol) & finite
+    t = jnp.where(finite & ok_in, t, 0.0)
+    status = status | jnp.where(converged, 0, int(AllocStatus.FAILED))
+    status = jnp.where(ok_in, status, int(AllocStatus.INVALID_INPUT)).astype(jnp.int32)
+
+    torque = t * TORQUE_SCALE
+    return AllocationResult(
+        torque=torque,
+        yaw_acc=jnp.dot(prob.a_eq, torque) + prob.yaw_offset,
+        yaw_target=b * s.ya + prob.yaw_offset,
+        yaw_range=jnp.stack([amin, amax]) * s.ya + prob.yaw_offset,
+        force=jnp.dot(prob.c_t2f, torque),
+        power=jnp.dot(prob.p_coef, torque),
+        status=status,
+        valid=converged & ok_in,
+    )
