@@ -60,6 +60,7 @@ def run_dir(tmp_path_factory):
 
 def test_run_directory_layout(run_dir):
     assert {p.name for p in run_dir.iterdir()} == {
+        "manifest.json",
         "config.toml",
         "summary.json",
         "timeseries",
@@ -156,7 +157,9 @@ def test_existing_out_refused_then_forced(run_dir, tmp_path, capsys):
     argv = ["simulate", str(job), "--out", str(out), "--chunk", "2", "--no-progress",
             "--force", "--max-figures", "1", "--no-timeseries"]  # fmt: skip
     assert main(argv) == 0
-    assert {p.name for p in out.iterdir()} == {"config.toml", "summary.json", "figures"}
+    assert {p.name for p in out.iterdir()} == {
+        "manifest.json", "config.toml", "summary.json", "figures"
+    }
     assert {p.name for p in (out / "figures").iterdir()} == {"cvt_speed9"}
     s = json.loads((out / "summary.json").read_text())
     assert [r["name"] for r in s["runs"]] == ["cvt_speed9", "cvt_speed15", "left2"]

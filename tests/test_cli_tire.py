@@ -22,7 +22,9 @@ def synth_dir(tmp_path_factory):
 
 def test_synth_writes_runs_and_truth(synth_dir):
     names = sorted(p.name for p in synth_dir.iterdir())
-    assert names == ["synth_cornering_SI.dat", "synth_drivebrake_SI.dat", "truth.json"]
+    assert names == [
+        "manifest.json", "synth_cornering_SI.dat", "synth_drivebrake_SI.dat", "truth.json"
+    ]
     doc = json.loads((synth_dir / "truth.json").read_text())
     assert doc["seed"] == 2 and doc["size"] == "small"
 
@@ -35,6 +37,7 @@ def test_fit_writes_params_report_tables_plots(synth_dir, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "binned" in text and "gradient" in text
     expect = {
+        "manifest.json",
         "tire_params.json",
         "tire_params_binned.json",
         "per_tables.json",
@@ -61,7 +64,7 @@ def test_fit_writes_params_report_tables_plots(synth_dir, tmp_path, capsys):
 def test_plot_default_and_file(tmp_path):
     assert main(["tire", "plot", "--out", str(tmp_path / "per22")]) == 0
     names = {p.name for p in (tmp_path / "per22").iterdir()}
-    assert names == {"tire_curves.png", "load_dependence.png", "resultant.png"}
+    assert names == {"manifest.json", "tire_curves.png", "load_dependence.png", "resultant.png"}
     tire.save_params(tire.TireParams.per22(), tmp_path / "p.json")
     assert main(["tire", "plot", str(tmp_path / "p.json"), "--out", str(tmp_path / "f")]) == 0
     assert (tmp_path / "f" / "tire_curves.png").read_bytes()[:8] == PNG

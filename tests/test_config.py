@@ -94,10 +94,14 @@ BAD = [
     ("[simulation]\nx64 = 'yes'\n" + STEP, "simulation.x64: expected true or false"),
     ("[simulation]\nduration = 0\n" + STEP, "simulation.duration = 0 is outside"),
     ("[simulation]\nduration = 1\n" + STEP, "simulation.duration = 1 s is shorter than run"),
-    ("[car]\nmass = -3\n" + STEP, "car.mass: PlantParams.mass = -3.0 is outside"),
+    ("[car]\nmass = -3\n" + STEP, "car.mass = -3.0 kg is outside the allowed range (0, inf) kg"),
+    # the plausible range on the field (grams for kilograms), widened only explicitly
+    ("[car]\nmass = 296000\n" + STEP, "car.mass = 296000.0 kg is outside the plausible range"),
+    ("[ranges]\n'car.mass' = [5, 1]\n" + STEP, "ranges.car.mass = [5, 1]: LO must be below"),
+    ("[ranges]\n'plant.mass' = [5, 10]\n" + STEP, "ranges.plant.mass: expected \"car.NAME\""),
     ("[car]\nmasss = 3\n" + STEP, "car.masss: unknown parameter 'masss'"),
     ("[car]\nmass = 'heavy'\n" + STEP, "car.mass: expected a number, got a string"),
-    ("[car]\neta_gb = 1.5\n" + STEP, "car.eta_gb: PlantParams.eta_gb = 1.5 is outside"),
+    ("[car]\neta_gb = 1.5\n" + STEP, "car.eta_gb = 1.5 is outside the allowed range (0, 1]"),
     ("[car]\ntire.lambda_mux = 0\n" + STEP, "car.tire.lambda_mux = 0.0 is outside"),
     ("[car]\nmu_road = [1, 1]\n" + STEP, "car.mu_road: parameter 'mu_road' has shape (4,)"),
     ("[car]\nn_substeps = 0\n" + STEP, "car.n_substeps = 0 must be >= 1"),
@@ -105,7 +109,7 @@ BAD = [
     ("[controller]\np_gain = -1\n" + STEP, "controller.p_gain = -1.0 is outside"),
     ("[controller]\n'yaw_v[2]' = 100\n" + STEP, "controller.yaw_v = [0.0, 3.0, 100.0"),
     ("[controller]\nperiod = 0\n" + STEP, "controller.period = 0 is outside"),
-    ("[driver]\nki = -1\n" + STEP, "driver.ki = -1.0 is outside"),
+    ("[driver]\nki = -1\n" + STEP, "driver.ki = -1.0 1/m is outside the allowed range [0, inf)"),
     ("[simulation]\n", "scenario: no [[scenario]] tables"),
     ("[scenario]\nkind = 'skidpad'\n", "scenario: expected an array of tables"),
     ("[[scenario]]\nspeed = 3\n", "scenario[0].kind: missing"),
@@ -193,3 +197,17 @@ def test_build_job_x64(x64):
     assert cfg.simulation.x64 is True
     assert sc.plant.mass.dtype == np.float64 and sc.manoeuvre.steer_v.dtype == np.float64
     assert jax.config.jax_enable_x64
+
+
+def test_widened_plausible_range_is_accepted_and_round_trips(tmp_path):
+    """A value outside the field's plausible range (tvsjax.dynamics.PlantParams.mass:
+    [100, 1000] kg) is accepted once the job widens that range, and the resolved config keeps
+    the widening; the allowed range (mass > 0) still applies."""
+    text = "[car]\nmass = 2000\n[ranges]\n'car.mass' = [50, 5000]\n" + STEP
+    cfg = _parse(text)
+    assert cfg.ranges == {"car.mass": (50.0, 5000.0)} and cfg.car == {"mass": 2000.0}
+    f = tmp_path / "resolved.toml"
+    f.write_text(C.dump_config(cfg))
+    assert C.load_config(f) == cfg
+    with pytest.raises(UserError, match="allowed range"):
+        _parse("[car]\nmass = -1\n[ranges]\n'car.mass' = [-5, 5000]\n" + STEP)

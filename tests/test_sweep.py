@@ -24,6 +24,7 @@ import pytest
 from tvsjax import sweep
 from tvsjax._errors import UserError
 from tvsjax.cli import main
+from tvsjax.rundir import RunDirExists
 
 KPIS = ["yaw_rms", "ay_peak", "beta_peak", "energy"]
 
@@ -232,8 +233,9 @@ def test_resume_after_kill_gives_the_same_table(spec, runner, reference, tmp_pat
     assert sorted(p.name for p in (out / "parts").iterdir())[0].startswith("part-00000")
     assert not (out / "results.parquet").exists() and not (out / "results.csv").exists()
     (out / "parts" / ".part-00001.csv.x.tmp").write_text("half-written")  # a torn write
-    with pytest.raises(UserError, match="--resume"):
+    with pytest.raises(RunDirExists, match="already holds this sweep") as exc:
         sweep.run_sweep(spec, out, backend=be, progress=False)
+    assert exc.value.resumable  # the command line offers --resume (test_cli_sweep_resume_hint)
     other = _doc()
     other["sweep"]["seed"] = 99
     with pytest.raises(UserError, match="different sweep"):
@@ -327,6 +329,23 @@ def test_cli_sweep_example_check_and_run(tmp_path, capsys):
     assert "plant.h_cg: [0.25, 0.35] m linear" in capsys.readouterr().out
     assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
     assert "file not found" in capsys.readouterr().err
+
+
+def test_cli_names_the_flags_for_an_existing_sweep(reference, tmp_path, capsys):
+    """The library raises RunDirExists (resumable); the command line turns it into a message
+    naming --resume and --force, before anything is compiled."""
+    import tomli_w
+
+    spec_file = tmp_path / "s.toml"
+    spec_file.write_text(tomli_w.dumps(_doc()))
+    before = sorted(p.name for p in reference.out.iterdir())
+    rc = main(["sweep", str(spec_file), "--out", str(reference.out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--resume" in err and "--force" in err and "Traceback" not in err
+    assert sorted(p.name for p in reference.out.iterdir()) == before
+    rc = main(["sweep", str(spec_file), "--out", str(tmp_path / "none"), "--resume"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "nothing to resume" in err and not (tmp_path / "none").exists()
 
 
 # --- autodiff sensitivities ----------------------------------------------------------------------

@@ -61,12 +61,16 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def save_figure(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> None:
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
+    """Save a matplotlib figure as PNG atomically (and close it if pyplot manages it).
+
+    Build figures on `matplotlib.figure.Figure`: saving one needs no pyplot and no backend, so
+    the user's backend (a notebook's, for example) is never changed."""
+    import sys
 
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png", **savefig_kwargs)
-    plt.close(fig)
+    if "matplotlib.pyplot" in sys.modules:  # a pyplot figure: release it from pyplot's registry
+        sys.modules["matplotlib.pyplot"].close(fig)
 
 
 def _json_default(obj: Any) -> Any:

@@ -21,6 +21,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from tvsjax import manoeuvres as _man
+from tvsjax._param import param
 from tvsjax.manoeuvres import Manoeuvre
 from tvsjax.steering import SteeringParams
 
@@ -30,24 +31,22 @@ def _f(x: ArrayLike) -> Array:
 
 
 class DriverParams(eqx.Module):
-    """Driver gains [ASSUMED]: `kp` [1/(m/s)], `ki` [1/m], `brake_pressure_max` [MPa],
-    `wheelbase` [m] used by pure pursuit, `steering` (rack fit for the ratio)."""
+    """The driver model's parameters [ASSUMED]; units and ranges on the fields. `steering`:
+    the rack fit it uses for the steering ratio."""
 
-    kp: Array
-    ki: Array
-    brake_pressure_max: Array
-    wheelbase: Array
-    steering: SteeringParams
+    kp: Array = param(0.4, "1/(m/s)", lo=0.0, lo_open=False, plausible=(0.0, 20.0),
+                      doc="speed PI: pedal per m/s of speed error", source="ASSUMED")
+    ki: Array = param(0.4, "1/m", lo=0.0, lo_open=False, plausible=(0.0, 20.0),
+                      doc="speed PI: pedal per metre of integrated speed error", source="ASSUMED")
+    brake_pressure_max: Array = param(8.0, "MPa", lo=0.0, plausible=(0.5, 30.0),
+                                      doc="line pressure at full brake pedal", source="ASSUMED")
+    wheelbase: Array = param(0.7922471 + 0.7828529, "m", lo=0.0, plausible=(0.5, 5.0),
+                             doc="wheelbase used by pure pursuit", source="TVS_SPEC 1")
+    steering: SteeringParams = eqx.field(default_factory=SteeringParams.per22)
 
     @classmethod
     def default(cls) -> DriverParams:
-        return cls(
-            kp=_f(0.4),
-            ki=_f(0.4),
-            brake_pressure_max=_f(8.0),
-            wheelbase=_f(0.7922471 + 0.7828529),
-            steering=SteeringParams.per22(),
-        )
+        return cls()
 
 
 class DriverState(eqx.Module):

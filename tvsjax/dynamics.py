@@ -122,6 +122,7 @@ from jax.typing import ArrayLike
 
 from tvsjax._errors import UserError
 from tvsjax._numerics import safe_sqrt, smooth_abs
+from tvsjax._param import check_tree, param
 from tvsjax.kinematics import V_REG, Geometry
 from tvsjax.steering import SteeringParams, wheel_steer
 from tvsjax.tire import TireParams, tire_forces
@@ -176,136 +177,73 @@ def _per_wheel(x: ArrayLike) -> Array:
     return jnp.broadcast_to(jnp.asarray(x, dtype=float), (4,))
 
 
-_SCALARS = (
-    "mass",
-    "h_cg",
-    "izz",
-    "cda",
-    "cla",
-    "x_cop",
-    "rho_air",
-    "g",
-    "roll_split_front",
-    "c_rr",
-    "omega_rr",
-    "r_eff",
-    "eta_gb",
-    "eta_m",
-    "t_max",
-    "p_max",
-    "tau_motor",
-    "brake_omega_off",
-    "brake_fade_width",
-    "v_reg",
-)
-_WHEELS = ("j_wheel", "gear", "brake_coef", "mu_road")
-
-
 class PlantParams(eqx.Module):
-    """All parameters of the plant (the car), as array leaves; PER22 defaults in `per22()`.
+    """All parameters of the plant (the car), as array leaves; PER22 defaults (`per22()`).
 
-    Scalars (shape ()):
+    Every leaf states its unit, allowed range, plausible range, default and source on its
+    field below (`tvsjax._param.param`); `tvsjax.schema` derives the checks, the unit tables
+    and the reference of the job keys (`car.<name>`) from them. Provenance tags: [DOC] PER's
+    documents (TVS_SPEC 1), [ASSUMED] values this package chose where PER gives none.
 
-    - `mass` [kg] 296 incl. a 60 kg driver [ASSUMED, TVS_SPEC 1]; `h_cg` CoG height [m] 0.295
-      [ASSUMED]; `izz` yaw inertia [kg·m²] 209.3 [ASSUMED] (the controller's J = 75 is separate).
-    - `cda`, `cla` drag and downforce area [m²] 1.174, 2.157 [ASSUMED]; `x_cop` centre of
-      pressure ahead of the CoG [m] 0 [ASSUMED]; `rho_air` [kg/m³] 1.225; `g` [m/s²] 9.81.
-    - `roll_split_front` front share of the roll stiffness [-] 0.5 [ASSUMED].
-    - `c_rr` rolling resistance coefficient [-] 0.015 [ASSUMED]; `omega_rr` [rad/s] 1.0, the
-      width of its smooth sign.
-    - `r_eff` effective tire radius [m] 0.2228169 [DOC].
-    - `eta_gb` gearbox efficiency 0.97, `eta_m` motor efficiency 0.85 [DOC].
-    - `t_max` motor torque limit [N·m] 25, `p_max` electrical power limit per motor [W] 15000
-      [DOC]; `tau_motor` first-order torque lag [s] 0 (0 = no lag).
-    - `brake_omega_off` [rad/s] 5 (PER's brake cut-out speed), `brake_fade_width` [rad/s] 5
-      (module docstring, Brakes).
-    - `v_reg` [m/s] 0.5, the standstill regularisation speed of the slip quantities
-      (`kinematics.V_REG`).
-
-    Per wheel (shape (4,), order FL, FR, RL, RR; a scalar broadcasts):
-
-    - `j_wheel` spin inertia of wheel + rotor + reflected drivetrain [kg·m²] 0.25 [ASSUMED].
-    - `gear` motor:wheel ratio [6.63043, 6.63043, 7.95652, 7.95652] [DOC].
-    - `brake_coef` [N·m/MPa] [61.3278, 61.3278, 40.5366, 40.5366] [DOC, TVS_SPEC 5].
-    - `mu_road` road friction scale on μ_x and μ_y [-] 2/3 (TVS_SPEC 4 Decision).
-
-    Sub-models: `geometry` (`Geometry`), `tire` (`TireParams`), `steering` (`SteeringParams`),
-    the plant's own copies. Static: `n_substeps`, the number of integrator substeps per `step`.
+    Per-wheel leaves have shape (4,), order FL, FR, RL, RR (a scalar broadcasts). Sub-models:
+    `geometry` (`Geometry`), `tire` (`TireParams`), `steering` (`SteeringParams`), the
+    plant's own copies (the controller has its own beliefs). Static: `n_substeps`, the number
+    of integrator substeps per `step`, and `integrator`.
     """
 
-    mass: Array
-    h_cg: Array
-    izz: Array
-    cda: Array
-    cla: Array
-    x_cop: Array
-    rho_air: Array
-    g: Array
-    roll_split_front: Array
-    c_rr: Array
-    omega_rr: Array
-    r_eff: Array
-    eta_gb: Array
-    eta_m: Array
-    t_max: Array
-    p_max: Array
-    tau_motor: Array
-    brake_omega_off: Array
-    brake_fade_width: Array
-    v_reg: Array
-    j_wheel: Array
-    gear: Array
-    brake_coef: Array
-    mu_road: Array
-    geometry: Geometry
-    tire: TireParams
-    steering: SteeringParams
-    n_substeps: int = eqx.field(static=True)
-    integrator: str = eqx.field(static=True)
-
-    def __init__(
-        self,
-        *,
-        mass: ArrayLike = 296.0,
-        h_cg: ArrayLike = 0.295,
-        izz: ArrayLike = 209.3,
-        cda: ArrayLike = 1.174,
-        cla: ArrayLike = 2.157,
-        x_cop: ArrayLike = 0.0,
-        rho_air: ArrayLike = 1.225,
-        g: ArrayLike = 9.81,
-        roll_split_front: ArrayLike = 0.5,
-        c_rr: ArrayLike = 0.015,
-        omega_rr: ArrayLike = 1.0,
-        r_eff: ArrayLike = 0.2228169,
-        eta_gb: ArrayLike = 0.97,
-        eta_m: ArrayLike = 0.85,
-        t_max: ArrayLike = 25.0,
-        p_max: ArrayLike = 15000.0,
-        tau_motor: ArrayLike = 0.0,
-        brake_omega_off: ArrayLike = 5.0,
-        brake_fade_width: ArrayLike = 5.0,
-        v_reg: ArrayLike = V_REG,
-        j_wheel: ArrayLike = 0.25,
-        gear: ArrayLike = (6.63043, 6.63043, 7.95652, 7.95652),
-        brake_coef: ArrayLike = (61.3278, 61.3278, 40.5366, 40.5366),
-        mu_road: ArrayLike = 2.0 / 3.0,
-        geometry: Geometry | None = None,
-        tire: TireParams | None = None,
-        steering: SteeringParams | None = None,
-        n_substeps: int = 6,
-        integrator: str = "ros2",
-    ):
-        loc = locals()
-        for name in _SCALARS:
-            setattr(self, name, _scalar(loc[name]))
-        for name in _WHEELS:
-            setattr(self, name, _per_wheel(loc[name]))
-        self.geometry = Geometry.per22() if geometry is None else geometry
-        self.tire = TireParams.per22() if tire is None else tire
-        self.steering = SteeringParams.per22() if steering is None else steering
-        self.n_substeps = int(n_substeps)
-        self.integrator = str(integrator)
+    mass: Array = param(296.0, "kg", lo=0.0, plausible=(100.0, 1000.0),
+                        doc="total mass incl. a 60 kg driver", source="ASSUMED, TVS_SPEC 1")
+    h_cg: Array = param(0.295, "m", lo=0.0, plausible=(0.05, 1.0), doc="CoG height",
+                        source="ASSUMED")
+    izz: Array = param(209.3, "kg*m^2", lo=0.0, plausible=(10.0, 3000.0),
+                       doc="yaw inertia (the controller's J = 75 is separate)", source="ASSUMED")
+    cda: Array = param(1.174, "m^2", lo=0.0, plausible=(0.0, 5.0), doc="drag area",
+                       source="ASSUMED")
+    cla: Array = param(2.157, "m^2", plausible=(-2.0, 10.0),
+                       doc="downforce area (negative: lift)", source="ASSUMED")
+    x_cop: Array = param(0.0, "m", plausible=(-2.0, 2.0),
+                         doc="centre of pressure ahead of the CoG", source="ASSUMED")
+    rho_air: Array = param(1.225, "kg/m^3", lo=0.0, plausible=(0.5, 2.0), doc="air density")
+    g: Array = param(9.81, "m/s^2", lo=0.0, plausible=(1.0, 30.0), doc="gravity")
+    roll_split_front: Array = param(0.5, "-", lo=0.0, hi=1.0, lo_open=False,
+                                    doc="front share of the roll stiffness", source="ASSUMED")
+    c_rr: Array = param(0.015, "-", lo=0.0, lo_open=False, plausible=(0.0, 0.1),
+                        doc="rolling resistance coefficient", source="ASSUMED")
+    omega_rr: Array = param(1.0, "rad/s", lo=0.0, plausible=(1e-3, 100.0),
+                            doc="width of the rolling resistance's smooth sign")
+    r_eff: Array = param(0.2228169, "m", lo=0.0, plausible=(0.1, 0.5),
+                         doc="effective tire radius", source="DOC")
+    eta_gb: Array = param(0.97, "-", lo=0.0, hi=1.0, doc="gearbox efficiency", source="DOC")
+    eta_m: Array = param(0.85, "-", lo=0.0, hi=1.0, doc="motor efficiency", source="DOC")
+    t_max: Array = param(25.0, "N*m", lo=0.0, plausible=(1.0, 500.0),
+                         doc="motor torque limit", source="DOC")
+    p_max: Array = param(15000.0, "W", lo=0.0, plausible=(100.0, 1e6),
+                         doc="electrical power limit per motor", source="DOC")
+    tau_motor: Array = param(0.0, "s", lo=0.0, lo_open=False, plausible=(0.0, 1.0),
+                             doc="first-order motor torque lag (0: none)")
+    brake_omega_off: Array = param(5.0, "rad/s", lo=0.0, lo_open=False, plausible=(0.0, 100.0),
+                                   doc="PER's brake cut-out wheel speed", source="DOC")
+    brake_fade_width: Array = param(5.0, "rad/s", lo=0.0, plausible=(1e-3, 100.0),
+                                    doc="width of the brakes' C1 fade (module docstring)")
+    v_reg: Array = param(V_REG, "m/s", lo=0.0, plausible=(1e-3, 5.0),
+                         doc="standstill regularisation speed of the slip quantities")
+    j_wheel: Array = param(0.25, "kg*m^2", lo=0.0, plausible=(1e-3, 10.0), per_wheel=True,
+                           doc="spin inertia of wheel, rotor and reflected drivetrain",
+                           source="ASSUMED")
+    gear: Array = param((6.63043, 6.63043, 7.95652, 7.95652), "-", lo=0.0,
+                        plausible=(1.0, 30.0), per_wheel=True, doc="motor:wheel ratio",
+                        source="DOC")
+    brake_coef: Array = param((61.3278, 61.3278, 40.5366, 40.5366), "N*m/MPa", lo=0.0,
+                              lo_open=False, plausible=(0.0, 1000.0), per_wheel=True,
+                              doc="brake torque per line pressure", source="DOC, TVS_SPEC 5")
+    mu_road: Array = param(2.0 / 3.0, "-", lo=0.0, plausible=(0.05, 2.0), per_wheel=True,
+                           doc="road friction scale on mu_x and mu_y",
+                           source="TVS_SPEC 4 Decision")
+    geometry: Geometry = eqx.field(default_factory=Geometry.per22)
+    tire: TireParams = eqx.field(default_factory=TireParams.per22)
+    steering: SteeringParams = eqx.field(default_factory=SteeringParams.per22)
+    n_substeps: int = eqx.field(static=True, default=6, converter=int)
+    integrator: str = eqx.field(static=True, default="ros2", converter=str)
 
     def __check_init__(self):
         if self.n_substeps < 1:
@@ -323,55 +261,9 @@ class PlantParams(eqx.Module):
     def check(self) -> PlantParams:
         """Eager range check of concrete values (not for use under jit); returns self.
 
-        Raises `UserError` naming the field, its value and the allowed range.
-        """
-        rules = {
-            "mass": (0.0, None),
-            "h_cg": (0.0, None),
-            "izz": (0.0, None),
-            "cda": (0.0, None),
-            "rho_air": (0.0, None),
-            "g": (0.0, None),
-            "r_eff": (0.0, None),
-            "j_wheel": (0.0, None),
-            "gear": (0.0, None),
-            "eta_gb": (0.0, 1.0),
-            "eta_m": (0.0, 1.0),
-            "t_max": (0.0, None),
-            "p_max": (0.0, None),
-            "omega_rr": (0.0, None),
-            "brake_fade_width": (0.0, None),
-            "v_reg": (0.0, None),
-        }
-        closed = {
-            "roll_split_front": (0.0, 1.0),
-            "c_rr": (0.0, None),
-            "tau_motor": (0.0, None),
-            "brake_omega_off": (0.0, None),
-            "brake_coef": (0.0, None),
-            "mu_road": (0.0, None),
-            "cla": (None, None),
-            "x_cop": (None, None),
-        }
-        import numpy as np
-
-        for name, (lo, hi) in {**rules, **closed}.items():
-            v = np.asarray(getattr(self, name))
-            strict = name in rules
-            bad = ~np.isfinite(v)
-            if lo is not None:
-                bad |= (v <= lo) if strict else (v < lo)
-            if hi is not None:
-                bad |= v > hi
-            if np.any(bad):
-                lo_s = "-inf" if lo is None else lo
-                hi_s = "inf" if hi is None else hi
-                br = "(" if strict else "["
-                raise UserError(
-                    f"PlantParams.{name} = {v.tolist()} is outside the allowed range "
-                    f"{br}{lo_s}, {hi_s}]"
-                )
-        return self
+        Raises `UserError` naming the field, its value and the allowed (or plausible) range,
+        as declared on the fields (`tvsjax.schema.check_tree`)."""
+        return check_tree(self, "PlantParams.")
 
 
 # --- state, input, output ---------------------------------------------------------------------

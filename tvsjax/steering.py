@@ -17,6 +17,8 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from tvsjax._param import param
+
 _IN_TO_MM = 25.4
 
 
@@ -27,14 +29,11 @@ class SteeringParams(eqx.Module):
     - `coef` (4,): [S1, S2, S3, S4] of the tire-angle cubic, x in mm, θ in deg.
     """
 
-    slope: Array
-    coef: Array
-
-    def __init__(
-        self, slope: ArrayLike = 0.00962, coef: ArrayLike = (7e-5, -0.0038, 0.6536, 0.1061)
-    ):
-        self.slope = jnp.asarray(slope, dtype=float)
-        self.coef = jnp.asarray(coef, dtype=float)
+    slope: Array = param(0.00962, "in/deg", lo=0.0, plausible=(1e-4, 0.1),
+                         doc="rack travel per steering-wheel degree", source="TVS_SPEC 2")
+    coef: Array = param((7e-5, -0.0038, 0.6536, 0.1061), "deg(mm)", shape=(4,),
+                        doc="S1..S4 of the tire-angle cubic (x in mm, angle in deg)",
+                        source="TVS_SPEC 2")
 
     @classmethod
     def per22(cls) -> SteeringParams:

@@ -34,6 +34,10 @@ r"""Fitting the Radt/Milliken tire model (`tvsjax.tire`) to Calspan/TTC data, tw
 
 Data conventions are those of `tvsjax.tiredata.ttc` (F_z > 0 in compression, α > 0 gives F_y > 0,
 SAE slip ratio), which are the model's (TVS_SPEC 0): the fit is signed, not on magnitudes.
+
+Why this file is long: PER's binned procedure and the global gradient fit share the data
+masks, the load bins, the PER-table conversion and the error report that compares them; split
+apart, each half would import the other's private helpers.
 """
 
 from __future__ import annotations
@@ -492,7 +496,7 @@ def fit_gradient(
     params = tr.to_params(u, start)
     loss = np.concatenate(losses) if losses else np.zeros(0)
     if not np.all(np.isfinite(loss)):
-        raise UserError("gradient fit diverged (non-finite loss); lower --lr")
+        raise UserError("gradient fit diverged (non-finite loss); lower the learning rate (lr)")
     return GradientFit(params, loss, n_steps, float(learning_rate))
 
 

@@ -42,6 +42,10 @@ FY = −C·SA, so `alpha_sign = −1`) is assumed and recorded as such. FX vs sl
 
 Malformed input raises `tvsjax.UserError` naming the file, the line or channel and what was
 expected. Rows whose required channels are NaN are dropped and counted (`RunInfo.n_dropped`).
+
+Why this file is long: it is one concept (a TTC run read into the tidy table) for two
+file formats and two unit systems, with the per-file sign checks and the error messages that
+name file, line and channel; the parts share the channel and unit tables, so they stay together.
 """
 
 from __future__ import annotations

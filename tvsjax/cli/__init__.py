@@ -1,8 +1,10 @@
 """The `tvsjax` command.
 
-Each job lives in its own module and registers its subcommand here (`register(subparsers)`
-sets `func` on its parser). User mistakes raise `tvsjax.UserError`; `main` prints the message
-and exits with status 2, without a traceback.
+A thin layer: each subcommand's module in this package parses its flags, calls the library and
+prints (`register(subparsers)` sets `func` on its parser); the flags shared by several commands
+come from `tvsjax.cli.args`. User mistakes raise `tvsjax.UserError`; `main` prints the message
+(run-directory errors translated into this command's flags) and exits with status 2, without
+a traceback.
 
 float64: JAX enables it only globally, so the library never does. Subcommands that need it
 accept `--x64`, which `main` applies here, at the application entry point.
@@ -19,11 +21,12 @@ from tvsjax._errors import UserError
 
 # (module, attribute) of each subcommand's `register` function, in --help order.
 _SUBCOMMANDS: tuple[str, ...] = (
-    "tvsjax._cli_tire",
-    "tvsjax._cli_simulate",
-    "tvsjax._cli_tune",
-    "tvsjax._cli_export",
-    "tvsjax._cli_sweep",
+    "tvsjax.cli.tire",
+    "tvsjax.cli.simulate",
+    "tvsjax.cli.config",
+    "tvsjax.cli.tune",
+    "tvsjax.cli.export",
+    "tvsjax.cli.sweep",
 )
 
 
@@ -58,8 +61,14 @@ def main(argv: list[str] | None = None) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    from tvsjax.cli.args import run_dir_message
+    from tvsjax.rundir import RunDirError
+
     try:
         rc = args.func(args)
+    except RunDirError as exc:
+        print(f"tvsjax {args.command}: error: {run_dir_message(exc, args)}", file=sys.stderr)
+        return 2
     except UserError as exc:
         print(f"tvsjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -69,5 +78,3 @@ def main(argv: list[str] | None = None) -> int:
     return int(rc or 0)
 
 
-if __name__ == "__main__":
-    sys.exit(main())

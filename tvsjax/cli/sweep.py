@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from tvsjax._errors import UserError
+from tvsjax.cli.args import add_progress_arg, add_run_dir_args, mode_of, positive_int
 
 
 def register(subparsers) -> None:
@@ -30,7 +31,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("spec", nargs="?", type=Path, help="sweep spec (TOML)")
     p.add_argument("--example", action="store_true", help="print (or --out) an example spec")
-    p.add_argument("--out", type=Path, help="run directory (default: runs/sweep_<spec name>)")
+    add_run_dir_args(p, out_help="run directory (default: runs/sweep_<spec name>; with "
+                     "--example: a file for the example spec)", required=False, resume=True,
+                     force=True)  # fmt: skip
     p.add_argument(
         "--backend",
         choices=("local", "ray"),
@@ -44,7 +47,7 @@ def register(subparsers) -> None:
         help="Ray cluster to join (HOST:PORT of the head, ray://HOST:10001, or "
         "auto); default: start a local Ray with workers x cpus-per-worker CPUs",
     )
-    p.add_argument("--workers", type=int, default=2, help="Ray actors (default 2)")
+    p.add_argument("--workers", type=positive_int, default=2, help="Ray actors (default 2)")
     p.add_argument("--cpus-per-worker", type=float, default=1.0, help="Ray num_cpus per actor")
     p.add_argument("--gpus-per-worker", type=float, default=0.0, help="Ray num_gpus per actor")
     p.add_argument(
@@ -52,14 +55,9 @@ def register(subparsers) -> None:
         help="persistent JAX compilation cache of the Ray actors "
         "(default $TVSJAX_JAX_CACHE or ~/.cache/tvsjax/jax on each node)",
     )
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the sweep in --out (same spec), skipping finished chunks",
-    )
     p.add_argument("--check", action="store_true", help="validate the spec and exit")
     p.add_argument("--no-figures", action="store_true", help="do not write the figures")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_arg(p)
     p.set_defaults(func=_sweep)
 
     s = subparsers.add_parser(
@@ -100,6 +98,7 @@ def _sweep(args) -> int:
         return 0
     if args.spec is None:
         raise UserError("give a sweep spec (TOML), or --example to print one")
+    mode = mode_of(args)
     spec = sw.load_spec(args.spec)
     print(
         f"{args.spec}: {spec.design} design, {spec.n} points x {len(spec.parameters)} "
@@ -128,7 +127,8 @@ def _sweep(args) -> int:
         spec,
         out,
         backend=backend,
-        resume=args.resume,
+        resume=mode == "resume",
+        force=mode == "force",
         progress=not args.no_progress,
         figures=not args.no_figures,
     )

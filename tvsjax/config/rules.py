@@ -1,0 +1,79 @@
+"""Allowed ranges of the job parameters whose fields do not declare them yet (see
+`tvsjax.schema`: a declared leaf is checked against its own field, never against these tables),
+the ranges of manoeuvre builder arguments, and the limits of a job (delay, duration, runs)."""
+
+from __future__ import annotations
+
+from tvsjax.config.values import Rule
+
+MAX_DELAY = 0.5
+"""Largest accepted sensor-to-motor delay [s]."""
+MAX_DURATION = 3600.0
+"""Largest accepted simulated time [s]."""
+MAX_RUNS = 100_000
+"""Largest accepted number of runs after product expansion."""
+
+POS = Rule(0.0)
+NONNEG = Rule(0.0, lo_closed=True)
+FRACTION = Rule(0.0, 1.0, lo_closed=True)
+
+SHARED_RULES = {
+    "geometry.lf": POS,
+    "geometry.lr": POS,
+    "geometry.sf": POS,
+    "geometry.sr": POS,
+    "tire.lambda_mux": POS,
+    "tire.lambda_muy": POS,
+    "tire.c_fz": Rule(0.0, lo_closed=True, increasing=True),
+    "tire.c_val": NONNEG,
+}
+"""Rules for the sub-models that the car and the controller both carry."""
+
+CONTROLLER_RULES = {
+    "p_gain": NONNEG,
+    "i_gain": NONNEG,
+    "t_gain": NONNEG,
+    "yaw_v": Rule(0.0, lo_closed=True, increasing=True),
+    "yaw_rmax": POS,
+    "ku": NONNEG,
+    "j_z": POS,
+    "r_eff": POS,
+    "gear_ratio": POS,
+    "c_t2f": POS,
+    "eta_m": Rule(0.0, 1.0),
+    "p_motor": POS,
+    "t_motor": POS,
+    "omega_regen_min": NONNEG,
+    "p_batt": POS,
+    "p_regen": NONNEG,
+    "tau_motor": NONNEG,
+    "k_limit": POS,
+    "mu_factor_y": POS,
+    "mu_factor_x": POS,
+    "brake_coef": NONNEG,
+    "mass": POS,
+    "cog_height": NONNEG,
+    "rho_air": POS,
+    "roll_split_front": FRACTION,
+    **SHARED_RULES,
+}
+"""Allowed ranges of `ControllerParams` leaves (`cla` and the tire polynomials: any finite)."""
+
+BUILDER_ARG_RULES = {
+    "speed": Rule(0.0, 40.0, lo_closed=True),
+    "v_start": Rule(0.0, 40.0, lo_closed=True),
+    "duration": Rule(0.0, MAX_DURATION),
+    "ramp_time": POS,
+    "step_time": POS,
+    "rise": POS,
+    "freq": POS,
+    "cycles": POS,
+    "laps": POS,
+    "radius": POS,
+    "rate_deg_s": POS,
+    "max_deg": POS,
+    "dwell": NONNEG,
+    "mu_low": Rule(0.0, 2.0),
+}
+"""Ranges of manoeuvre builder arguments [m/s, s, Hz, m, deg/s, deg]; keys starting with `t_`
+(event times [s]) must be >= 0 and before the manoeuvre's end."""
