@@ -246,6 +246,31 @@ def test_resume_after_kill_gives_the_same_table(spec, runner, reference, tmp_pat
     _equal_tables(sweep.read_table(res.table_path), reference.table)
 
 
+def test_resume_recomputes_a_damaged_part(spec, runner, reference, tmp_path, capsys):
+    """A part file whose bytes no longer match the manifest's checksum (a garbled number, a row
+    cut short) is computed again on resume, and the final table is still the reference."""
+    out = tmp_path / "sweep"
+    be = sweep.LocalBackend(runner=runner)
+    first = sweep.run_sweep(spec, out, backend=be, progress=False, figures=False)
+    fmt = first.summary["table"].rsplit(".", 1)[1]
+    part0 = out / "parts" / f"part-00000.{fmt}"
+    part1 = out / "parts" / f"part-00001.{fmt}"
+    if fmt == "csv":
+        text = part0.read_text()
+        part0.write_text(text.replace(".", "x", 1))  # a garbled number
+        part1.write_text("\n".join(part1.read_text().splitlines()[:-1])[:-3])  # cut mid-row
+    else:
+        part0.write_bytes(part0.read_bytes()[:-20])
+        part1.write_bytes(b"garbage")
+    res = sweep.run_sweep(spec, out, backend=be, progress=False, resume=True, figures=False)
+    assert sorted(res.summary["timing"]["recomputed_parts"]) == [
+        f"parts/part-00000.{fmt}", f"parts/part-00001.{fmt}"
+    ]
+    assert res.summary["timing"]["points_this_session"] == 8
+    assert "is damaged" in capsys.readouterr().err
+    _equal_tables(res.table, reference.table)
+
+
 def test_csv_and_parquet_tables_agree(runner, reference, tmp_path):
     spec_csv = sweep.parse_spec(_doc(format="csv"))
     res = sweep.run_sweep(

@@ -110,6 +110,25 @@ def test_uscs_conversion_factors_by_hand(tmp_path):
     assert d.runs[0].units == "USCS"
 
 
+def test_loads_implausible_for_their_unit_are_flagged(tmp_path):
+    """A unit row that says lb over numbers in N (1000 "lb" = 4448 N at the 90th percentile)
+    is outside FZ_PLAUSIBLE (100-4000 N): the run still loads, with a TireDataWarning and a
+    WARNING note naming FZ and the unit; the same numbers labelled N load silently."""
+    names = "ET V N SA IA RL P FX FY FZ MZ TSTC SL".split()
+    rows = [f"{i * 0.01} 40 300 {sa} 0 20 82 10 {-300 * sa} -1000 1 40 0.01"
+            for i, sa in enumerate([1.0, -1.0, 2.0] * 5)]  # fmt: skip
+    units_n = "s kph rpm deg deg cm kPa N N N N-m degC none".split()
+    ok = _write(tmp_path / "n.dat", ["title", " ".join(names), " ".join(units_n), *rows])
+    assert not any("WARNING" in n for n in ttc.load_run(ok).runs[0].notes)
+    units_lb = "s kph rpm deg deg cm kPa N N lb N-m degC none".split()
+    bad = _write(tmp_path / "lb.dat", ["title", " ".join(names), " ".join(units_lb), *rows])
+    with pytest.warns(ttc.TireDataWarning, match=r"FZ looks implausible.*'lb'"):
+        d = ttc.load_run(bad)
+    assert any(n.startswith("WARNING: ") and "check the unit row of FZ" in n
+               for n in d.runs[0].notes)  # fmt: skip
+    np.testing.assert_allclose(d.fz, 1000 * 4.4482216152605, rtol=1e-6)
+
+
 def test_fy_sign_checked_per_file(tmp_path):
     """A file whose FY rises with SA gets alpha = +SA; a run at one SA falls back to SAE."""
     rows_pos = [_row(sa=sa, fy=300 * sa) for sa in np.linspace(-2, 2, 21)]

@@ -186,6 +186,10 @@ def load_params(path: str | os.PathLike) -> TireParams:
         raise UserError(f"{path}: tire parameter file not found") from None
     except json.JSONDecodeError as exc:
         raise UserError(f"{path}: not valid JSON ({exc})") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a tire parameter file (not UTF-8 text)") from None
+    except IsADirectoryError:
+        raise UserError(f"{path}: is a directory, not a tire parameter file") from None
     if not isinstance(doc, dict) or "params" not in doc:
         raise UserError(f"{path}: not a tvsjax tire parameter file (no 'params' object)")
     return TireParams.from_dict(doc["params"], source=str(path))

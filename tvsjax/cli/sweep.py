@@ -47,9 +47,12 @@ def register(subparsers) -> None:
         help="Ray cluster to join (HOST:PORT of the head, ray://HOST:10001, or "
         "auto); default: start a local Ray with workers x cpus-per-worker CPUs",
     )
-    p.add_argument("--workers", type=positive_int, default=2, help="Ray actors (default 2)")
-    p.add_argument("--cpus-per-worker", type=float, default=1.0, help="Ray num_cpus per actor")
-    p.add_argument("--gpus-per-worker", type=float, default=0.0, help="Ray num_gpus per actor")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="Ray actors (default 2; --backend ray only)")  # fmt: skip
+    p.add_argument("--cpus-per-worker", type=float, default=None,
+                   help="Ray num_cpus per actor (default 1)")  # fmt: skip
+    p.add_argument("--gpus-per-worker", type=float, default=None,
+                   help="Ray num_gpus per actor (default 0)")  # fmt: skip
     p.add_argument(
         "--cache-dir",
         help="persistent JAX compilation cache of the Ray actors "
@@ -90,6 +93,9 @@ def _sweep(args) -> int:
     from tvsjax._io import write_text
 
     if args.example:
+        if args.spec is not None or args.check:
+            raise UserError("--example prints the example spec and takes no SPEC or --check; "
+                            "write it with --example --out FILE, then check that file")  # fmt: skip
         if args.out is None:
             sys.stdout.write(sw.EXAMPLE_SPEC)
         else:
@@ -99,6 +105,28 @@ def _sweep(args) -> int:
     if args.spec is None:
         raise UserError("give a sweep spec (TOML), or --example to print one")
     mode = mode_of(args)
+    if args.backend == "ray":
+        cpus = 1.0 if args.cpus_per_worker is None else args.cpus_per_worker
+        gpus = 0.0 if args.gpus_per_worker is None else args.gpus_per_worker
+        if not cpus > 0 or not gpus >= 0:
+            raise UserError(f"--cpus-per-worker must be > 0 and --gpus-per-worker >= 0, got "
+                            f"{cpus:g} and {gpus:g}")  # fmt: skip
+        backend = sw.RayBackend(
+            address=args.ray_address,
+            workers=2 if args.workers is None else args.workers,
+            num_cpus=cpus,
+            num_gpus=gpus,
+            cache_dir=args.cache_dir,
+        )
+    else:
+        for flag, v in (("--ray-address", args.ray_address), ("--workers", args.workers),
+                        ("--cpus-per-worker", args.cpus_per_worker),
+                        ("--gpus-per-worker", args.gpus_per_worker),
+                        ("--cache-dir", args.cache_dir)):  # fmt: skip
+            if v is not None:
+                raise UserError(f"{flag} needs --backend ray (the local backend runs in this "
+                                "process, on its JAX devices)")  # fmt: skip
+        backend = sw.LocalBackend()
     spec = sw.load_spec(args.spec)
     print(
         f"{args.spec}: {spec.design} design, {spec.n} points x {len(spec.parameters)} "
@@ -111,18 +139,6 @@ def _sweep(args) -> int:
             print(f"  {p.name}: [{p.lo:g}, {p.hi:g}] {p.unit} {p.scale}")
         return 0
     out = args.out if args.out is not None else Path("runs") / f"sweep_{args.spec.stem}"
-    if args.backend == "ray":
-        backend = sw.RayBackend(
-            address=args.ray_address,
-            workers=args.workers,
-            num_cpus=args.cpus_per_worker,
-            num_gpus=args.gpus_per_worker,
-            cache_dir=args.cache_dir,
-        )
-    else:
-        if args.ray_address is not None:
-            raise UserError("--ray-address needs --backend ray")
-        backend = sw.LocalBackend()
     res = sw.run_sweep(
         spec,
         out,

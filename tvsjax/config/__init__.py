@@ -90,14 +90,17 @@ from tvsjax.config.rules import (
     MAX_DELAY,
     MAX_DURATION,
     MAX_RUNS,
+    MIN_DURATION,
     SHARED_RULES,
+    STEER_MAX_DEG,
 )
 from tvsjax.config.values import Rule, flatten, integer, number, reject_unknown, table, type_name
 
 __all__ = [
     "ALLOCATIONS", "BUILDER_ARG_RULES", "CONTROLLER_RULES", "Config", "DEFAULT_TOML",
-    "Job", "MAX_DELAY", "MAX_DURATION", "MAX_RUNS", "Rule", "Run",
-    "SCENARIO_KEYS", "SECTIONS", "SHARED_RULES", "SIMULATION_KEYS", "STATIC_KEYS", "Simulation",
+    "Job", "MAX_DELAY", "MAX_DURATION", "MAX_RUNS", "MIN_DURATION", "Rule", "Run",
+    "SCENARIO_KEYS", "SECTIONS", "SHARED_RULES", "SIMULATION_KEYS", "STATIC_KEYS",
+    "STEER_MAX_DEG", "Simulation",
     "apply_overrides", "build_job", "default_config", "default_document", "dump_config",
     "flatten", "integer", "load_config", "load_document", "number", "parse_config",
     "reject_unknown", "table", "to_document", "type_name",

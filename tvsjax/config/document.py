@@ -29,6 +29,13 @@ def load_document(path: str | os.PathLike) -> dict[str, Any]:
         raise UserError(f"{path}: is a directory, not a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise UserError(
+            f"{path}: not a TOML file (not UTF-8 text: byte {exc.start} is 0x"
+            f"{exc.object[exc.start]:02x}); give a job file written as text"
+        ) from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read it ({exc.strerror})") from None
 
 
 # --- the default job ----------------------------------------------------------------------------

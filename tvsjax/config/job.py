@@ -25,6 +25,7 @@ from tvsjax.config.rules import (
     MAX_DELAY,
     MAX_DURATION,
     MAX_RUNS,
+    MIN_DURATION,
     NONNEG,
     SHARED_RULES,
 )
@@ -311,18 +312,24 @@ def _expand_table(i: int, table: Any, used_seeds: int) -> list[Run]:
         run_name = name + "".join(f"_{k}{_fmt(v)}" for k, v in zip(swept, combo, strict=True))
         m = _build_manoeuvre(kind, args, where)
         duration = round(float(m.duration), 6)  # float32 round-off out of names and files
-        for k, v in args.items():
-            if k.startswith("t_") and v >= duration:
-                raise UserError(
-                    f"{where}.{k} = {v:g} s is not before the manoeuvre's end ({duration:g} s); "
-                    "lengthen its duration or move the event"
-                )
+        if duration < MIN_DURATION:
+            raise UserError(
+                f"{where}.duration = {duration:g} s: shorter than {MIN_DURATION:g} s (fewer than "
+                "~7 controller periods of 15 ms), too short for any manoeuvre or KPI"
+            )
         resolved = {}
         for p in bparams.values():  # fill the builder's defaults: the run is self-describing
             if p.name in args:
                 resolved[p.name] = args[p.name]
             elif p.default is not None:  # None: computed by the builder (skidpad duration)
                 resolved[p.name] = p.default
+        for k, v in resolved.items():  # given or defaulted: an event must happen
+            if k.startswith("t_") and isinstance(v, (int, float)) and v >= duration:
+                how = "" if k in args else " (its default)"
+                raise UserError(
+                    f"{where}.{k} = {v:g} s{how} is not before the manoeuvre's end "
+                    f"({duration:g} s); lengthen its duration or move the event"
+                )
         runs.append(
             Run(
                 name=run_name,

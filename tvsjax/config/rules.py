@@ -8,6 +8,11 @@ from tvsjax.config.values import Rule
 
 MAX_DELAY = 0.5
 """Largest accepted sensor-to-motor delay [s]."""
+STEER_MAX_DEG = 180.0
+"""Largest steering-wheel angle a manoeuvre may ask for [deg]: beyond any FS car's lock (PER22's
+rack fit, TVS_SPEC 2, covers about ±120°); a larger value is a typing or unit mistake."""
+MIN_DURATION = 0.1
+"""Shortest accepted manoeuvre [s] (about 7 controller periods of 15 ms)."""
 MAX_DURATION = 3600.0
 """Largest accepted simulated time [s]."""
 MAX_RUNS = 100_000
@@ -71,9 +76,10 @@ BUILDER_ARG_RULES = {
     "laps": POS,
     "radius": POS,
     "rate_deg_s": POS,
-    "max_deg": POS,
     "dwell": NONNEG,
     "mu_low": Rule(0.0, 2.0),
+    "steer_deg": Rule(-STEER_MAX_DEG, STEER_MAX_DEG, lo_closed=True),
+    "max_deg": Rule(0.0, STEER_MAX_DEG),
 }
 """Ranges of manoeuvre builder arguments [m/s, s, Hz, m, deg/s, deg]; keys starting with `t_`
 (event times [s]) must be >= 0 and before the manoeuvre's end."""

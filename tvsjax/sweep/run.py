@@ -5,8 +5,10 @@ summary.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -50,12 +52,41 @@ def _part_path(out: Path, cid: int, fmt: str) -> Path:
     return out / "parts" / f"part-{cid:05d}.{fmt}"
 
 
-def _finished_parts(rd: RunDir, spec: SweepSpec, fmt: str) -> set[int]:
-    """Chunk ids whose part files exist in a resumed run directory."""
-    return {c for c in range(spec.n_chunks) if _part_path(rd.path, c, fmt).exists()}
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _manifest_fields(out: Path, spec: SweepSpec, fmt: str, done: set[int]) -> dict[str, Any]:
+def _finished_parts(rd: RunDir, spec: SweepSpec, fmt: str) -> tuple[set[int], dict[int, str],
+                                                                     list[str]]:  # fmt: skip
+    """Chunks of a resumed run directory whose part files are intact: (ids, {id: sha256},
+    names of the damaged parts). A part counts only if its checksum matches the manifest and
+    it reads back with the expected rows and columns; a damaged part (torn, garbled, edited)
+    is removed so that its chunk is computed again."""
+    known = {int(k): v for k, v in rd.manifest.get("part_sha256", {}).items()}
+    done, sums, damaged = set(), {}, []
+    for cid in range(spec.n_chunks):
+        path = _part_path(rd.path, cid, fmt)
+        if not path.exists():
+            continue
+        ok = known.get(cid) == _sha256(path)
+        if ok:
+            try:
+                t = read_table(path)
+                n = min(spec.chunk, spec.n - cid * spec.chunk)
+                ok = list(t) == columns(spec) and all(len(v) == n for v in t.values())
+            except (OSError, ValueError, IndexError, KeyError):
+                ok = False
+        if ok:
+            done.add(cid)
+            sums[cid] = known[cid]
+        else:
+            damaged.append(str(path.relative_to(rd.path)))
+            path.unlink()
+    return done, sums, damaged
+
+
+def _manifest_fields(out: Path, spec: SweepSpec, fmt: str, done: set[int],
+                     sums: dict[int, str]) -> dict[str, Any]:  # fmt: skip
     return {
         "sweep_format_version": FORMAT_VERSION,
         "spec_hash": spec.hash,
@@ -66,6 +97,7 @@ def _manifest_fields(out: Path, spec: SweepSpec, fmt: str, done: set[int]) -> di
         "columns": columns(spec),
         "finished_chunks": sorted(done),
         "parts": {str(c): str(_part_path(out, c, fmt).relative_to(out)) for c in sorted(done)},
+        "part_sha256": {str(c): sums[c] for c in sorted(done)},
     }
 
 
@@ -101,9 +133,12 @@ def run_sweep(
         fmt = rd.manifest.get("table_format", fmt)
         if fmt == "parquet":
             table_format("parquet")  # pyarrow must still be importable
-        done = _finished_parts(rd, spec, fmt)
+        done, sums, damaged = _finished_parts(rd, spec, fmt)
+        for name in damaged:
+            print(f"tvsjax sweep: {out / name} is damaged (checksum or contents); it is "
+                  "computed again", file=sys.stderr)  # fmt: skip
     else:
-        done = set()
+        done, sums, damaged = set(), {}, []
     values = design_values(spec)
     try:
         backend.connect()
@@ -119,7 +154,7 @@ def run_sweep(
             f"# sweep spec from {spec.source}, hash {spec.hash}\n"
             + tomli_w.dumps(plain_document(spec.document)),
         )
-    rd.update(**_manifest_fields(out, spec, fmt, done))
+    rd.update(**_manifest_fields(out, spec, fmt, done, sums))
     jobs = [
         (cid, values[cid * spec.chunk : (cid + 1) * spec.chunk])
         for cid in range(spec.n_chunks)
@@ -140,9 +175,11 @@ def run_sweep(
             ) as bar:
                 for cid, kp, st in backend.map(jobs):
                     tab = chunk_table(spec, cid, values[cid * spec.chunk :][: len(st)], kp, st)
-                    write_table(_part_path(out, cid, fmt), tab, fmt)
+                    part = _part_path(out, cid, fmt)
+                    write_table(part, tab, fmt)
+                    sums[cid] = _sha256(part)
                     done.add(cid)
-                    rd.update(**_manifest_fields(out, spec, fmt, done))
+                    rd.update(**_manifest_fields(out, spec, fmt, done, sums))
                     n_new += len(st)
                     bar.update(len(st))
                     if after_chunk is not None:
@@ -172,6 +209,7 @@ def run_sweep(
             "run_s": run_s,
             "total_s": total_s,
             "points_this_session": n_new,
+            "recomputed_parts": damaged,
             "points_per_s": n_new / run_s if run_s > 0 else None,
             "note": "run_s excludes compilation (compile_s: slowest worker)",
         },

@@ -54,6 +54,7 @@ import dataclasses
 import math
 import os
 import re
+import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -225,6 +226,16 @@ def unit_system(units: dict[str, str]) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # output table
+
+
+FZ_PLAUSIBLE = (100.0, 4000.0)
+"""Plausible range [N] of the 90th-percentile vertical load of a TTC run (FSAE tires are tested
+at about 50-350 lb, 220-1560 N): outside it the file's unit row is probably wrong (lb written
+for N, or the reverse)."""
+
+
+class TireDataWarning(UserWarning):
+    """Tire data that loads but looks wrong (e.g. implausible loads for the stated unit)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -560,6 +571,16 @@ def _convert(
         fz_sign = -1.0
     fz = fz_sign * fz_raw
     loaded = fz > max(50.0, 0.1 * float(np.percentile(fz, 90)))
+    fz90 = float(np.percentile(fz, 90))
+    if not FZ_PLAUSIBLE[0] <= fz90 <= FZ_PLAUSIBLE[1]:
+        u = unit_of.get("FZ", "?")
+        msg = (
+            f"{path}: FZ looks implausible for a Formula Student tire test: its 90th "
+            f"percentile is {fz90:.0f} N after reading the file's unit {u!r} (expected "
+            f"{FZ_PLAUSIBLE[0]:.0f}-{FZ_PLAUSIBLE[1]:.0f} N); check the unit row of FZ"
+        )
+        notes.append("WARNING: " + msg)
+        warnings.warn(msg, TireDataWarning, stacklevel=3)
 
     sa_deg = si["SA"] / _DEG
     fy = si["FY"]
