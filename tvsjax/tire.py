@@ -46,7 +46,6 @@ import os
 from collections.abc import Mapping
 
 import equinox as eqx
-import interpax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -199,29 +198,100 @@ def _fz_fit(params: TireParams, fz: ArrayLike) -> Array:
     return jnp.clip(fz, FZ_FLOOR, params.c_fz[-1])
 
 
+def _horner(coef: Array, x: Array) -> Array:
+    """`jnp.polyval(coef, x)` unrolled (the same Horner operations; no loop to trace)."""
+    y = coef[0] * jnp.ones_like(x)
+    for c in coef[1:]:
+        y = y * x + c
+    return y
+
+
 def kx(params: TireParams, fz: ArrayLike) -> Array:
     """Longitudinal slip stiffness $k_x(F_z) = A_1F_z + A_2$ [N per unit slip]."""
-    return jnp.polyval(params.kx_coef, _fz_fit(params, fz))
+    return _horner(params.kx_coef, _fz_fit(params, fz))
 
 
 def mux(params: TireParams, fz: ArrayLike) -> Array:
     """Longitudinal friction coefficient $\\mu_x(F_z)$, including `lambda_mux` [-]."""
-    return params.lambda_mux * jnp.polyval(params.mux_coef, _fz_fit(params, fz))
+    return params.lambda_mux * _horner(params.mux_coef, _fz_fit(params, fz))
 
 
 def muy(params: TireParams, fz: ArrayLike) -> Array:
     """Lateral friction coefficient $\\mu_y(F_z)$, including `lambda_muy` [-]."""
-    return params.lambda_muy * jnp.polyval(params.muy_coef, _fz_fit(params, fz))
+    return params.lambda_muy * _horner(params.muy_coef, _fz_fit(params, fz))
 
 
 def cornering_stiffness(params: TireParams, fz: ArrayLike) -> Array:
-    """Cornering stiffness $C(F_z)$ [N/rad]: PCHIP (monotone cubic, `interpax` "monotonic",
-    identical to `scipy.interpolate.PchipInterpolator`) through (`c_fz`, `c_val`)."""
-    fzc = _fz_fit(params, fz)
-    shape = jnp.shape(fzc)
-    flat = jnp.reshape(fzc, (-1,))
-    out = interpax.interp1d(flat, params.c_fz, params.c_val, method="monotonic", extrap=True)
-    return jnp.reshape(out, shape)
+    """Cornering stiffness $C(F_z)$ [N/rad]: PCHIP (monotone cubic, identical to `interpax`
+    "monotonic" and to `scipy.interpolate.PchipInterpolator`) through (`c_fz`, `c_val`), see
+    `pchip`."""
+    return pchip(_fz_fit(params, fz), params.c_fz, params.c_val)
+
+
+def _safediv(a: Array, b: Array) -> Array:
+    """a/b, 0 where b == 0 (double-where: finite gradients)."""
+    zero = b == 0
+    return jnp.where(zero, 0.0, a / jnp.where(zero, 1.0, b))
+
+
+def pchip_slopes(x: ArrayLike, y: ArrayLike) -> Array:
+    """Knot derivatives of the PCHIP interpolant (Fritsch–Carlson weighted harmonic mean,
+    zero at a local extremum; one-sided three-point ends, Moler, *Numerical Computing with
+    MATLAB* 3.6), exactly `interpax`'s "monotonic" rule. `x` (n,) strictly increasing, n >= 2;
+    `y` (n,)."""
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    hk = x[1:] - x[:-1]
+    mk = (y[1:] - y[:-1]) / hk
+    if x.shape[-1] == 2:  # a straight line (what the general rule gives for two knots)
+        return jnp.concatenate([mk, mk])
+    smk = jnp.sign(mk)
+    flat = (smk[1:] != smk[:-1]) | (mk[1:] == 0) | (mk[:-1] == 0)
+    w1 = 2 * hk[1:] + hk[:-1]
+    w2 = hk[1:] + 2 * hk[:-1]
+    whmean = _safediv(_safediv(w1, mk[:-1]) + _safediv(w2, mk[1:]), w1 + w2)
+    dk = jnp.where(flat, 0.0, _safediv(jnp.ones_like(whmean), whmean))
+
+    def edge(h0, h1, m0, m1):
+        d = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+        wrong = jnp.sign(d) != jnp.sign(m0)
+        over = (jnp.sign(m0) != jnp.sign(m1)) & (jnp.abs(d) > 3.0 * jnp.abs(m0))
+        return jnp.where(wrong, 0.0, jnp.where(over, 3.0 * m0, d))
+
+    d0 = edge(hk[0], hk[1], mk[0], mk[1])
+    d1 = edge(hk[-1], hk[-2], mk[-1], mk[-2])
+    return jnp.concatenate([d0[None], dk, d1[None]])
+
+
+def pchip(xq: ArrayLike, x: ArrayLike, y: ArrayLike) -> Array:
+    """PCHIP interpolation of the knots (`x`, `y`) at `xq` (any shape), extrapolating with the
+    end cubics (like `interpax.interp1d(..., method="monotonic", extrap=True)`).
+
+    Written for few knots (the tire's 7, the controller's 10): the cell is found by counting
+    knots (`searchsorted`'s "right" side) and the cell data are picked by a one-hot sum, so
+    a vmapped batch compiles to plain elementwise code (no search loop, no gather, no
+    runtime uniform-spacing test), ~30× fewer traced operations than `interpax`'s general
+    routine; values agree to round-off (Horner instead of the monomial sum).
+    """
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    xq = jnp.asarray(xq)
+    n = x.shape[-1]
+    d = pchip_slopes(x, y)
+    q = xq[..., None]
+    i = jnp.clip(jnp.sum(q >= x, axis=-1), 1, n - 1)[..., None]  # upper knot of the cell
+    idx = jnp.arange(n)
+    lo, hi = idx == i - 1, idx == i
+
+    def pick(sel, v):
+        return jnp.sum(jnp.where(sel, v, 0.0), axis=-1)
+
+    x0, x1 = pick(lo, x), pick(hi, x)
+    f0, f1 = pick(lo, y), pick(hi, y)
+    dx = x1 - x0
+    g0, g1 = pick(lo, d) * dx, pick(hi, d) * dx
+    t = (xq - x0) / dx
+    c2 = -3.0 * f0 + 3.0 * f1 - 2.0 * g0 - g1
+    c3 = 2.0 * f0 - 2.0 * f1 + g0 + g1
+    return f0 + t * (g0 + t * (c2 + t * c3))
 
 
 # --- non-dimensional resultant ----------------------------------------------------------------
@@ -254,6 +324,36 @@ def _eta_excess(eta0: Array, k: Array) -> Array:
 # --- forces -----------------------------------------------------------------------------------
 
 
+class LoadFits(eqx.Module):
+    """The load-dependent part of the tire model at given loads (TVS_SPEC 4), computed once and
+    reused for every slip state at those loads (e.g. all force evaluations of one plant
+    substep, whose loads are fixed). Fields broadcast like `fz`: `fz_pos` = max(F_z, 0),
+    `fz_n` = max(F_z, `FZ_FLOOR`) [N]; `kx` [N]; `mux`, `muy` [-] (with `mu_road`); `c`
+    [N/rad]; `eta0` [-] = Cμ_x/(k_xμ_y); `r_coef`: the resultant's (a, b, c, d)."""
+
+    fz_pos: Array
+    fz_n: Array
+    kx: Array
+    mux: Array
+    muy: Array
+    c: Array
+    eta0: Array
+    r_coef: Array
+
+
+def load_fits(params: TireParams, fz: ArrayLike, mu_road: ArrayLike = 1.0) -> LoadFits:
+    """`LoadFits` of the loads `fz` [N] on a road of friction scale `mu_road`."""
+    fz = jnp.asarray(fz)
+    fz_pos = jnp.maximum(fz, 0.0)
+    fz_n = jnp.maximum(fz, FZ_FLOOR)
+    kx_ = kx(params, fz)
+    mux_ = mux(params, fz) * mu_road
+    muy_ = muy(params, fz) * mu_road
+    c_ = cornering_stiffness(params, fz)
+    eta0 = c_ * mux_ / (kx_ * muy_)
+    return LoadFits(fz_pos, fz_n, kx_, mux_, muy_, c_, eta0, params.r_coef)
+
+
 class _Slip(eqx.Module):
     fz_pos: Array
     fz_n: Array
@@ -267,19 +367,15 @@ class _Slip(eqx.Module):
     eta0: Array
 
 
-def _normalise(params, fz, alpha, slip, mu_road) -> _Slip:
-    fz = jnp.asarray(fz)
-    fz_pos = jnp.maximum(fz, 0.0)
-    fz_n = jnp.maximum(fz, FZ_FLOOR)
-    kx_ = kx(params, fz)
-    mux_ = mux(params, fz) * mu_road
-    muy_ = muy(params, fz) * mu_road
-    c_ = cornering_stiffness(params, fz)
+def _normalise_fits(f: LoadFits, alpha, slip) -> _Slip:
     tan_a = jnp.tan(alpha)
-    s_bar = kx_ * slip / (mux_ * fz_n)
-    a_bar = c_ * tan_a / (muy_ * fz_n)
-    eta0 = c_ * mux_ / (kx_ * muy_)
-    return _Slip(fz_pos, fz_n, kx_, mux_, muy_, c_, tan_a, s_bar, a_bar, eta0)
+    s_bar = f.kx * slip / (f.mux * f.fz_n)
+    a_bar = f.c * tan_a / (f.muy * f.fz_n)
+    return _Slip(f.fz_pos, f.fz_n, f.kx, f.mux, f.muy, f.c, tan_a, s_bar, a_bar, f.eta0)
+
+
+def _normalise(params, fz, alpha, slip, mu_road) -> _Slip:
+    return _normalise_fits(load_fits(params, fz, mu_road), alpha, slip)
 
 
 def combined_slip(
@@ -288,6 +384,28 @@ def combined_slip(
     """Combined non-dimensional slip $k = \\sqrt{\\bar S^2 + \\bar\\alpha^2}$ (TVS_SPEC 4)."""
     n = _normalise(params, fz, alpha, slip, mu_road)
     return safe_norm(n.s_bar, n.a_bar)
+
+
+def forces_at(fits: LoadFits, alpha: ArrayLike, slip: ArrayLike) -> tuple[Array, Array]:
+    """`tire_forces` at loads whose `LoadFits` are given (the same operations, so the same
+    values): `(fx, fy)` [N] for slip angle `alpha` [rad] and slip ratio `slip` [-]."""
+    n = _normalise_fits(fits, alpha, slip)
+    k = safe_norm(n.s_bar, n.a_bar)
+    excess, s = _eta_excess(n.eta0, k)
+    eta = n.eta0 + excess
+    q = eta / n.eta0
+    beta = q * n.a_bar
+    den = jnp.square(n.s_bar) + jnp.square(beta)
+    pos = den > 0
+    frac = jnp.where(pos, jnp.square(n.a_bar) / jnp.where(pos, den, 1.0), 0.0)
+    lam2 = 1.0 - (1.0 - n.eta0) * (eta + n.eta0) * s * frac / jnp.square(n.eta0)
+    lam = jnp.sqrt(jnp.maximum(lam2, 1e-12))
+    a, b, c, d = fits.r_coef
+    rho = a * b * expm1_over_x(b * k) + c * d * expm1_over_x(d * k)
+    load = n.fz_pos / n.fz_n
+    fx = rho * lam * n.kx * slip * load
+    fy = rho * lam * q * n.c * n.tan_a * load
+    return fx, fy
 
 
 def tire_forces(
@@ -309,23 +427,9 @@ def tire_forces(
 
     All arguments broadcast together; returns `(fx, fy)` in N with the broadcast shape.
     Finite with finite gradients everywhere, including S = α = 0 and F_z <= 0.
+    Equal to `forces_at(load_fits(params, fz, mu_road), alpha, slip)`.
     """
-    n = _normalise(params, fz, alpha, slip, mu_road)
-    k = safe_norm(n.s_bar, n.a_bar)
-    excess, s = _eta_excess(n.eta0, k)
-    eta = n.eta0 + excess
-    q = eta / n.eta0
-    beta = q * n.a_bar
-    den = jnp.square(n.s_bar) + jnp.square(beta)
-    pos = den > 0
-    frac = jnp.where(pos, jnp.square(n.a_bar) / jnp.where(pos, den, 1.0), 0.0)
-    lam2 = 1.0 - (1.0 - n.eta0) * (eta + n.eta0) * s * frac / jnp.square(n.eta0)
-    lam = jnp.sqrt(jnp.maximum(lam2, 1e-12))
-    rho = _resultant_over_k(params, k)
-    load = n.fz_pos / n.fz_n
-    fx = rho * lam * n.kx * slip * load
-    fy = rho * lam * q * n.c * n.tan_a * load
-    return fx, fy
+    return forces_at(load_fits(params, fz, mu_road), alpha, slip)
 
 
 def fx_max(

@@ -1,0 +1,356 @@
+"""Profile of one closed-loop controller period, per car-step: FLOPs, bytes, time by stage.
+
+A "car-step" is one controller period (15 ms) of one scenario: driver, controller (yaw
+reference, PI, tire estimates, bounds, allocator), plant (`PlantParams.n_substeps` implicit
+substeps) and the KPI share of the run. Each stage is jitted ALONE, vmapped over the batch, on
+representative inputs (the state of a short closed-loop run of the benchmark's mixed manoeuvre
+set), and
+
+- FLOPs and bytes come from XLA's cost analysis of that stage. None of the stage programs
+  contains a loop (checked: the HLO is searched for `while`), so the count is honest; the plant
+  step's count is the substep's times `n_substeps` plus the end-of-step part, the KPIs' count
+  is per run divided by the number of periods. The whole loop's own cost analysis (which
+  counts the scan body once, and the substep scan inside it once) is printed next to the
+  honest total to show the size of that undercount.
+- time is the median of `--repeats` calls (`block_until_ready`); the sum of the stages is
+  compared with the full `simulate_batch` time per car-step (the difference is the loop's
+  own overhead and what fusion across stages saves).
+- achieved GFLOP/s = FLOPs per car-step x car-steps/s of the full loop, against an assumed
+  peak: cores x clock x 2 FMA ports x SIMD lanes x 2 (read from `lscpu`; `--peak-gflops`
+  overrides).
+
+The machine is shared and noisy: compare only numbers from the same run.
+
+    python experiments/profile_closed_loop.py [--batch 1024] [--duration 1.0] [--repeats 5]
+        [--out runs/profile_closed_loop] [--smoke]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import pathlib
+import re
+import statistics
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tvsjax import allocator as alloc
+from tvsjax import controller as ctl
+from tvsjax import driver as drv
+from tvsjax import dynamics as dyn
+from tvsjax import kpis, steering, tire
+from tvsjax import simulate as sim
+from tvsjax._io import write_json
+from tvsjax._numerics import safe_norm
+from tvsjax.kinematics import wheel_slip
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def cpu_peak_gflops() -> tuple[float, str]:
+    """Assumed fp32 peak from lscpu: cores x GHz x 2 FMA ports x lanes x 2 flop."""
+    try:
+        txt = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return float("nan"), "lscpu not available"
+    flags = re.search(r"Flags:\s*(.*)", txt)
+    flags = flags.group(1).split() if flags else []
+    cores = int(re.search(r"^CPU\(s\):\s*(\d+)", txt, re.M).group(1))
+    mhz = re.search(r"CPU max MHz:\s*([\d.]+)", txt)
+    bogo = re.search(r"BogoMIPS:\s*([\d.]+)", txt)
+    ghz = float(mhz.group(1)) / 1e3 if mhz else float(bogo.group(1)) / 2e3 if bogo else 2.0
+    lanes = 16 if "avx512f" in flags else 8 if "avx2" in flags else 4
+    peak = cores * ghz * 2 * lanes * 2
+    why = (
+        f"{cores} cores x {ghz:.2f} GHz (lscpu {'max MHz' if mhz else 'BogoMIPS/2'}) x 2 FMA "
+        f"ports x {lanes} fp32 lanes ({'AVX-512' if lanes == 16 else 'AVX2'}) x 2 flop/FMA"
+    )
+    return peak, why
+
+
+def _cost(compiled) -> dict:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, list):
+        ca = ca[0] if ca else {}
+    return {
+        "flops": float(ca.get("flops", 0.0)),
+        "transcendentals": float(ca.get("transcendentals", 0.0)),
+        "bytes": float(ca.get("bytes accessed", 0.0)),
+    }
+
+
+def _has_loop(compiled) -> bool:
+    return re.search(r"\bwhile\b", compiled.as_text()) is not None
+
+
+def _time(fn, args, repeats):
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def _stage(name, f, args, batch, repeats, scale=1.0):
+    """Jit `f` (already vmapped), return its per-car-step cost and time (x `scale`)."""
+    jf = jax.jit(f)
+    compiled = jf.lower(*args).compile()
+    c = _cost(compiled)
+    t = _time(compiled, args, repeats)
+    return {
+        "stage": name,
+        "flops": c["flops"] / batch * scale,
+        "transcendentals": c["transcendentals"] / batch * scale,
+        "bytes": c["bytes"] / batch * scale,
+        "time_us": t / batch * scale * 1e6,
+        "has_loop": _has_loop(compiled),
+    }
+
+
+def profile(batch: int, duration: float, repeats: int):
+    bench = _load("bench_closed_loop")
+    sc = bench.scenario_batch(batch, duration)
+    cfg = sim.SimConfig(duration=duration, record_allocation=True)
+    period = float(sc.controller.period)
+    n_periods = max(1, int(round(duration / period)))
+    res = sim.simulate_batch(sc, cfg)
+    jax.block_until_ready(res)
+
+    # representative inputs: the state at the end of the run
+    ps = res.final_plant
+    tr = res.trace
+    last = lambda a: a[:, -1]  # noqa: E731
+    prob = jax.tree.map(last, res.problems)
+    steer_wheel = last(tr.steer_wheel)
+    pedal, brake_p = last(tr.pedal), last(tr.brake_pressure)
+    torque = last(tr.torque)
+    t_now = jnp.full((batch,), duration)
+    ds0 = jax.vmap(lambda _: drv.DriverState.initial())(jnp.arange(batch))
+    cs0 = jax.vmap(lambda _: ctl.ControllerState.initial())(jnp.arange(batch))
+    pp = sc.plant
+    n_sub = int(pp.n_substeps)
+    h = period / n_sub
+    rows = []
+
+    def driver_stage(dp, ds, m, t, ps):
+        speed = safe_norm(ps.vx, ps.vy)
+        return drv.step(dp, ds, m, t, ps.x, ps.y, ps.psi, speed, period)
+
+    rows.append(
+        _stage(
+            "driver",
+            jax.vmap(driver_stage),
+            (sc.driver, ds0, sc.manoeuvre, t_now, ps),
+            batch,
+            repeats,
+        )
+    )
+
+    def meas_of(ps, sw):
+        return ctl.Measurement(
+            vx=ps.vx, vy=ps.vy, r=ps.r, omega=ps.omega, ax=ps.ax, ay=ps.ay, steer_wheel=sw
+        )
+
+    def tire_estimates(cp, ps, sw):
+        m = meas_of(ps, sw)
+        theta_l, theta_r = steering.tire_angles(cp.steering, m.steer_wheel)
+        z = jnp.zeros_like(theta_l)
+        steer4 = jnp.stack([theta_l, theta_r, z, z])
+        speed = safe_norm(m.vx, m.vy)
+        fz = ctl.estimated_loads(cp, speed, m.ax, m.ay)
+        sl = wheel_slip(cp.geometry, m.vx, m.vy, m.r, steer4, m.omega, cp.r_eff)
+        _, fy = tire.tire_forces(cp.tire, fz, sl.alpha, sl.slip)
+        fxm = tire.fx_max(cp.tire, fz, sl.alpha, cp.k_limit)
+        return fy, fxm
+
+    rows.append(
+        _stage(
+            "controller: tire estimates (Fy, Fx,max)",
+            jax.vmap(tire_estimates),
+            (sc.controller, ps, steer_wheel),
+            batch,
+            repeats,
+        )
+    )
+    acfg = alloc.AllocatorConfig()
+    rows.append(
+        _stage(
+            "controller: allocator (solve)",
+            jax.vmap(lambda pr: alloc.solve(pr, acfg)),
+            (prob,),
+            batch,
+            repeats,
+        )
+    )
+
+    def ctl_whole(cp, cs, ps, sw, d, bp):
+        return ctl.step(cp, cs, meas_of(ps, sw), d, bp)
+
+    whole = _stage(
+        "controller (whole step)",
+        jax.vmap(ctl_whole),
+        (sc.controller, cs0, ps, steer_wheel, pedal, brake_p),
+        batch,
+        repeats,
+    )
+
+    def sub(p, st, sw, tq, bp):
+        inp = dyn.PlantInput(steer=sw, torque=tq, brake=bp)
+        return dyn.substep(p, st, inp, steering.wheel_steer(p.steering, sw), h)
+
+    sub_row = _stage(
+        f"plant: one substep (x{n_sub})",
+        jax.vmap(sub),
+        (pp, ps, steer_wheel, torque, brake_p),
+        batch,
+        repeats,
+        scale=n_sub,
+    )
+
+    def plant_step(p, st, sw, tq, bp):
+        return dyn.step(p, st, dyn.PlantInput(steer=sw, torque=tq, brake=bp), period)
+
+    plant_row = _stage(
+        "plant: whole step (timed; FLOPs of the substep scan counted once)",
+        jax.vmap(plant_step),
+        (pp, ps, steer_wheel, torque, brake_p),
+        batch,
+        repeats,
+    )
+
+    def kpi_stage(tr, man, cp):
+        return kpis.compute(
+            tr, jnp.minimum(man.duration, n_periods * period), man.t_event, cp.geometry.wheelbase
+        )
+
+    kpi_row = _stage(
+        "KPIs (per run / periods)",
+        jax.vmap(kpi_stage),
+        (tr, sc.manoeuvre, sc.controller),
+        batch,
+        repeats,
+        scale=1.0 / n_periods,
+    )
+
+    ctl_other = {
+        "stage": "controller: rest (reference, PI, loads, bounds, problem)",
+        **{
+            k: whole[k] - rows[1][k] - rows[2][k]
+            for k in ("flops", "transcendentals", "bytes", "time_us")
+        },
+        "has_loop": whole["has_loop"],
+    }
+    rows.insert(3, ctl_other)
+    # plant: FLOPs = n_substeps x substep + the step's own part (its cost analysis counts the
+    # substep scan body once); time = the whole step timed (one call, as in the loop)
+    once = {k: plant_row[k] - sub_row[k] / n_sub for k in ("flops", "transcendentals", "bytes")}
+    plant = {
+        "stage": f"plant: step = {n_sub} substeps + end-of-step outputs",
+        **{k: sub_row[k] + once[k] for k in ("flops", "transcendentals", "bytes")},
+        "time_us": plant_row["time_us"],
+        "has_loop": sub_row["has_loop"],
+    }
+    rows += [plant, kpi_row]
+
+    # the full loop, as the benchmark runs it (no allocation problems recorded)
+    cfg_run = sim.SimConfig(duration=duration)
+    loop = jax.jit(lambda s: sim.simulate_batch(s, cfg_run))
+    compiled = loop.lower(sc).compile()
+    loop_cost = _cost(compiled)
+    t_loop = _time(compiled, (sc,), max(1, repeats // 2))
+    us_loop = t_loop / (batch * n_periods) * 1e6
+
+    total = {k: sum(r[k] for r in rows) for k in ("flops", "transcendentals", "bytes", "time_us")}
+    peak, why = cpu_peak_gflops()
+    steps_per_s = 1e6 / us_loop
+    achieved = total["flops"] * steps_per_s / 1e9
+    return {
+        "batch": batch,
+        "duration_s": duration,
+        "periods": n_periods,
+        "n_substeps": n_sub,
+        "stages": rows,
+        "plant_substep_alone": sub_row,
+        "sum_of_stages": total,
+        "full_loop": {
+            "time_us_per_car_step": us_loop,
+            "car_steps_per_s": steps_per_s,
+            "cost_analysis_flops_per_car_step_as_reported": loop_cost["flops"]
+            / (batch * n_periods),
+            "note": "XLA counts each loop body once: the reported whole-program FLOPs are per "
+            "ONE period and ONE substep; divide by batch x periods gives this tiny number",
+        },
+        "achieved_gflops": achieved,
+        "assumed_peak_gflops": peak,
+        "peak_basis": why,
+        "fraction_of_peak": achieved / peak if peak == peak else None,
+        "any_stage_has_loop": any(r["has_loop"] for r in rows),
+    }
+
+
+def print_table(rep):
+    print(
+        f"batch {rep['batch']}, {rep['periods']} periods, {rep['n_substeps']} substeps, "
+        f"backend {jax.default_backend()}"
+    )
+    print(f"{'stage':66s} {'kFLOP':>8s} {'transc':>7s} {'kB':>8s} {'us':>8s} {'time %':>6s}")
+    tot = rep["sum_of_stages"]
+    for r in rep["stages"]:
+        print(
+            f"{r['stage']:66s} {r['flops'] / 1e3:8.2f} {r['transcendentals']:7.0f} "
+            f"{r['bytes'] / 1e3:8.2f} {r['time_us']:8.3f} "
+            f"{100 * r['time_us'] / tot['time_us']:6.1f}"
+        )
+    print(
+        f"{'sum of stages':66s} {tot['flops'] / 1e3:8.2f} {tot['transcendentals']:7.0f} "
+        f"{tot['bytes'] / 1e3:8.2f} {tot['time_us']:8.3f}"
+    )
+    fl = rep["full_loop"]
+    print(
+        f"full loop: {fl['time_us_per_car_step']:.3f} us/car-step = "
+        f"{fl['car_steps_per_s']:.0f} car-steps/s; {rep['n_substeps']} substeps timed alone "
+        f"{rep['plant_substep_alone']['time_us']:.3f} us; whole-loop cost analysis as reported "
+        f"{fl['cost_analysis_flops_per_car_step_as_reported'] / 1e3:.3f} kFLOP/car-step"
+    )
+    print(
+        f"achieved {rep['achieved_gflops']:.2f} GFLOP/s of an assumed peak "
+        f"{rep['assumed_peak_gflops']:.0f} ({rep['peak_basis']}): "
+        f"{100 * (rep['fraction_of_peak'] or 0):.2f} %"
+    )
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--duration", type=float, default=1.0)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default="runs/profile_closed_loop")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes (the test suite runs this)")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.batch, args.duration, args.repeats = 4, 0.06, 1
+    rep = profile(args.batch, args.duration, args.repeats)
+    print_table(rep)
+    os.makedirs(args.out, exist_ok=True)
+    write_json(os.path.join(args.out, "profile_closed_loop.json"), rep)
+    return rep
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=4)
+    main()
