@@ -405,3 +405,31 @@ def test_numpy_plant_parity():
     spec.loader.exec_module(mod)
     worst = mod.parity_check(n_steps=8, n=3)
     assert max(worst.values()) < 1e-6, worst
+
+
+# --- step structure: integrators as objects ---------------------------------------------------
+
+
+def test_integrators_are_objects_and_config_names_map():
+    from tvsjax._errors import UserError
+
+    assert isinstance(D.PlantParams.per22().integrator, D.Ros2)
+    euler = D.PlantParams.per22(integrator="euler").integrator
+    assert isinstance(euler, D.LinearlyImplicitEuler) and euler.name == "euler"
+    # an instance and its configuration name give the same (static, hashable) parameters
+    a, b = D.PlantParams.per22(integrator=D.Ros2()), D.PlantParams.per22(integrator="ros2")
+    assert a.integrator == b.integrator and hash(a.integrator) == hash(b.integrator)
+    assert D.Ros2(frozen_jacobian=True) != D.Ros2()
+    assert set(D.INTEGRATORS) == {"ros2", "euler"}
+    with pytest.raises(UserError, match="PlantParams.integrator"):
+        D.PlantParams.per22(integrator="rk4")
+
+
+def test_euler_is_first_order_close_to_ros2():
+    # the same 20-step launch as in test_standstill_launch_straight_and_stable: the linearly
+    # implicit Euler scheme (first order) lands within 1 % of ROS2's speed
+    u = constant_inputs(20, torque=25.0)
+    ros2 = SIM(D.PlantParams.per22(), D.PlantState.at_rest(), u, DT)[0]
+    euler = SIM(D.PlantParams.per22(integrator="euler"), D.PlantState.at_rest(), u, DT)[0]
+    assert float(euler.vx) == pytest.approx(float(ros2.vx), rel=0.01)
+    assert float(euler.vx) != float(ros2.vx)

@@ -169,3 +169,15 @@ def _grad_check(duration, names):
 def test_gradients_match_finite_differences_2000_plant_steps(x64):
     # 5 s = 334 controller periods × 6 plant substeps = 2004 plant steps
     _grad_check(5.0, NAMES)
+
+
+def test_delay_line_plan():
+    # module docstring: delay = n·f + δ; PER's 22 ms at f = 15 ms is one whole period + 7 ms
+    line = sim.DelayLine.plan(0.022, 0.015)
+    assert (line.n_lag, line.split, line.n_hist) == (1, True, 3)
+    assert line.rem == pytest.approx(0.007)
+    none = sim.DelayLine.plan(0.0, 0.015)
+    assert (none.n_lag, none.split, none.n_hist) == (0, False, 2)
+    whole = sim.DelayLine.plan(0.030, 0.015)  # exactly two periods: one plant call per period
+    assert (whole.n_lag, whole.split) == (2, False)
+    assert sim.n_periods(sim.SimConfig(duration=2.5), 0.015) == 167

@@ -113,6 +113,7 @@ E_{motor}$ holds up to the second-order work of the discretised Coriolis terms (
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -120,6 +121,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from tvsjax import tire as _tire
 from tvsjax._errors import UserError
 from tvsjax._numerics import safe_sqrt, smooth_abs
 from tvsjax.kinematics import V_REG, Geometry
@@ -161,8 +163,6 @@ def motor_rpm_torque_limit(omega_m: ArrayLike) -> Array:
     return jnp.maximum((_A_T * i_max * i_max + _B_T * i_max + _C_T) / 100.0, 0.0)
 
 
-INTEGRATORS = ("ros2", "euler")
-"""Substep schemes: linearly implicit ROS2 (default, 2nd order) and linearly implicit Euler."""
 _ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 
 # --- parameters -------------------------------------------------------------------------------
@@ -261,7 +261,7 @@ class PlantParams(eqx.Module):
     tire: TireParams
     steering: SteeringParams
     n_substeps: int = eqx.field(static=True)
-    integrator: str = eqx.field(static=True)
+    integrator: Integrator = eqx.field(static=True)
 
     def __init__(
         self,
@@ -294,7 +294,7 @@ class PlantParams(eqx.Module):
         tire: TireParams | None = None,
         steering: SteeringParams | None = None,
         n_substeps: int = 6,
-        integrator: str = "ros2",
+        integrator: Integrator | str = "ros2",
     ):
         loc = locals()
         for name in _SCALARS:
@@ -305,15 +305,11 @@ class PlantParams(eqx.Module):
         self.tire = TireParams.per22() if tire is None else tire
         self.steering = SteeringParams.per22() if steering is None else steering
         self.n_substeps = int(n_substeps)
-        self.integrator = str(integrator)
+        self.integrator = integrator_from(integrator, "PlantParams.integrator")
 
     def __check_init__(self):
         if self.n_substeps < 1:
             raise UserError(f"PlantParams.n_substeps must be >= 1, got {self.n_substeps}")
-        if self.integrator not in INTEGRATORS:
-            raise UserError(
-                f"PlantParams.integrator must be one of {INTEGRATORS}, got {self.integrator!r}"
-            )
 
     @classmethod
     def per22(cls, **overrides) -> PlantParams:
@@ -566,7 +562,7 @@ def brake_fade(params: PlantParams, omega: ArrayLike) -> Array:
 
 
 class _Wheel(eqx.Module):
-    """Per-wheel quantities (each (4,)) that depend on the velocity states."""
+    """Per-wheel quantities (each (4,), or (4 directions, 4 wheels) for their partials)."""
 
     fx: Array
     fy: Array
@@ -576,13 +572,9 @@ class _Wheel(eqx.Module):
     t_rr: Array
 
 
-def _wheel_forces(params, fz, steer, p_brake, vx4, vy4, r4, om):
-    """Forces and resisting torques of each wheel; wheel i depends on (vx4[i], vy4[i], r4[i],
-    om[i]) only, so one JVP with all-ones tangents gives every wheel's own partial derivative.
-
-    Slip angle and slip ratio are `kinematics.wheel_slip`'s formulas (TVS_SPEC 3), evaluated
-    per wheel.
-    """
+def _kinematics4(params, steer, vx4, vy4, r4, om):
+    """Slip angle and slip ratio of each wheel (`kinematics.wheel_slip`'s formulas, TVS_SPEC
+    3); wheel i depends on (vx4[i], vy4[i], r4[i], om[i]) only."""
     px, py = params.geometry.positions()
     vix = vx4 - r4 * py
     viy = vy4 + r4 * px
@@ -592,13 +584,29 @@ def _wheel_forces(params, fz, steer, p_brake, vx4, vy4, r4, om):
     den = smooth_abs(v_long, params.v_reg)
     alpha = -jnp.arctan2(v_lat, den)
     slip = (params.r_eff * om - v_long) / den
-    fx, fy = tire_forces(params.tire, fz, alpha, slip, params.mu_road)
+    return alpha, slip
+
+
+def _resisting(params, fz, p_brake, om):
+    """Brake and rolling-resistance torques [N·m] of each wheel (module docstring)."""
     t_brake = params.brake_coef * jnp.maximum(p_brake, 0.0) * brake_fade(params, om)
     t_rr = params.c_rr * jnp.maximum(fz, 0.0) * params.r_eff * jnp.tanh(om / params.omega_rr)
-    wheel = _Wheel(
+    return t_brake, t_rr
+
+
+def _wheel(fx, fy, steer, t_brake, t_rr) -> _Wheel:
+    c, s = jnp.cos(steer), jnp.sin(steer)
+    return _Wheel(
         fx=fx, fy=fy, fxb=fx * c - fy * s, fyb=fx * s + fy * c, t_brake=t_brake, t_rr=t_rr
     )
-    return wheel, (alpha, slip)
+
+
+def _wheel_forces(params, fz, steer, p_brake, vx4, vy4, r4, om):
+    """Forces and resisting torques of each wheel, and (alpha, slip); wheel i depends on
+    (vx4[i], vy4[i], r4[i], om[i]) only."""
+    alpha, slip = _kinematics4(params, steer, vx4, vy4, r4, om)
+    fx, fy = tire_forces(params.tire, fz, alpha, slip, params.mu_road)
+    return _wheel(fx, fy, steer, *_resisting(params, fz, p_brake, om)), (alpha, slip)
 
 
 def _drag(params, vx):
@@ -651,59 +659,153 @@ def _solve3(a, b):
     return (c0 * b[0] + c1 * b[1] + c2 * b[2]) / det
 
 
-def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, h):
-    p = params
-    px, py = p.geometry.positions()
-    y0 = jnp.concatenate([jnp.stack([state.vx, state.vy, state.r]), state.omega])
-    fz = wheel_loads(p, state.vx, state.ax, state.ay)
+# --- the stages of one substep ----------------------------------------------------------------
 
-    # motors: clip, lag (exact first-order discretisation), clip at the current speed
+
+class MotorOutput(eqx.Module):
+    """`motor_stage` result, each (4,): applied motor torque `t_m` [N·m at the shaft] and the
+    drive torque at the wheel `t_wheel` [N·m] after the gearbox."""
+
+    t_m: Array
+    t_wheel: Array
+
+
+def motor_stage(params: PlantParams, state: PlantState, torque: Array, h) -> MotorOutput:
+    """Motors over one substep of h [s] (module docstring, Motors and Gearbox): the command
+    `torque` (4,) is clipped to the limits at the current motor speed, followed by the lag
+    (exact first-order discretisation; `tau_motor` = 0: none) and clipped again."""
+    p = params
     omega_m = p.gear * state.omega
     lo, hi = motor_torque_limits(p, omega_m)
-    target = jnp.clip(inputs.torque, lo, hi)
+    target = jnp.clip(torque, lo, hi)
     tau_pos = p.tau_motor > 0
     decay = jnp.where(tau_pos, jnp.exp(-h / jnp.where(tau_pos, p.tau_motor, 1.0)), 0.0)
     t_m = jnp.clip(target + decay * (state.motor_torque - target), lo, hi)
     eff = _gear_eff(p, t_m, state.omega)
-    t_wheel = p.gear * eff * t_m
+    return MotorOutput(t_m=t_m, t_wheel=p.gear * eff * t_m)
 
-    # forces and their partial derivatives (4 tangents: vx, vy, r, own ω)
-    ones4 = jnp.ones(4, dtype=y0.dtype)
 
-    def forces(y):
-        return _wheel_forces(
-            p, fz, steer, inputs.brake, y[0] * ones4, y[1] * ones4, y[2] * ones4, y[3:]
-        )[0]
+class WheelForces(eqx.Module):
+    """The wheel-force model of one substep: the loads `fz` (4,) [N] are fixed in it, so the
+    tire's load-dependent fits (`tire.LoadFits`) are evaluated once and reused for every
+    velocity state the integrator asks for. `steer` (4,) [rad] wheel angles, `p_brake` [MPa]."""
 
-    def forces4(vx4, vy4, r4, om):
-        return _wheel_forces(p, fz, steer, inputs.brake, vx4, vy4, r4, om)[0]
+    params: PlantParams
+    fz: Array
+    fits: _tire.LoadFits
+    steer: Array
+    p_brake: Array
 
-    primals = (state.vx * ones4, state.vy * ones4, state.r * ones4, state.omega)
-    w0, lin = jax.linearize(forces4, *primals)
-    eye = jnp.eye(4, dtype=y0.dtype)
-    tangents = tuple(eye[:, j : j + 1] * ones4 for j in range(4))
-    dw = jax.vmap(lin)(*tangents)  # each field (4 directions, 4 wheels)
+    @classmethod
+    def at_loads(cls, params: PlantParams, fz, steer, p_brake) -> WheelForces:
+        fits = _tire.load_fits(params.tire, fz, params.mu_road)
+        return cls(params=params, fz=fz, fits=fits, steer=steer, p_brake=p_brake)
 
+    def __call__(self, y: Array) -> _Wheel:
+        """Per-wheel forces and resisting torques at the velocity vector y (7,)."""
+        ones4 = jnp.ones(4, dtype=y.dtype)
+        p = self.params
+        alpha, slip = _kinematics4(p, self.steer, y[0] * ones4, y[1] * ones4, y[2] * ones4, y[3:])
+        fx, fy = _tire.forces_at(self.fits, alpha, slip)
+        return _wheel(fx, fy, self.steer, *_resisting(p, self.fz, self.p_brake, y[3:]))
+
+
+class Linearisation(eqx.Module):
+    """f and the matrix W ≈ ∂f/∂y of one substep, at its start y0 (7,) (module docstring).
+
+    `w0` wheel forces at y0; `dw` their partials, each field (4 directions vx, vy, r, own ω;
+    4 wheels), guarded; `jac` = W in arrow form for `_solve_arrow`; `f0` = f(y0); `drag0`,
+    `ddrag` drag and its slope. With `Integrator.frozen_jacobian` W is held constant under
+    differentiation (see `linearise`).
+    """
+
+    w0: _Wheel
+    dw: _Wheel
+    jac: tuple
+    f0: Array
+    drag0: Array
+    ddrag: Array
+
+    def solve(self, c, rhs) -> Array:
+        """(I − c·W)⁻¹ rhs."""
+        return _solve_arrow(self.jac, c, rhs)
+
+    def forces_along(self, w: _Wheel, z: Array) -> _Wheel:
+        """w + dW·z for a 7-vector z (per wheel: z[0:3] body, z[3+i] own spin): the
+        linearised forces the integrator applies."""
+        zw = jnp.concatenate([jnp.broadcast_to(z[:3, None], (3, 4)), z[None, 3:]])
+        return jax.tree_util.tree_map(lambda q, dq: q + jnp.sum(dq * zw, axis=0), w, self.dw)
+
+
+def linearise(
+    params: PlantParams, forces: WheelForces, y0: Array, t_wheel: Array, frozen: bool = False
+) -> Linearisation:
+    """f(y0) and W, the Jacobian of the tire, brake, rolling-resistance, drag and Coriolis
+    terms at fixed loads and motor torques (module docstring, Integration scheme).
+
+    Per wheel the tire force depends on the velocity states only through (α, S): the tire's
+    partials ∂(F_x, F_y)/∂(α, S) come from two forward-mode tangents of `tire.forces_at` (the
+    fits reused), the kinematic partials ∂(α, S)/∂(v_x, v_y, r, ω_i) from four tangents of
+    the cheap kinematics, and the chain rule joins them. Guard: a positive wheel diagonal (tire
+    past its peak) is removed, so I − γhW stays regular.
+
+    Derivatives: by default (`frozen` False) W is differentiated like every other quantity, so
+    `jax.grad`/`jax.jvp` of a simulation give the exact derivative of the discrete map (second-
+    order AD through the two tire tangents). With `frozen` True, W is `stop_gradient`-ed: the
+    derivative is then that of the discrete map with W held at its current value (a W-method
+    keeps its order for any W, so this is the derivative of a consistent second-order method,
+    not of the map that is run). It agrees with the exact one to O(h²) for non-stiff
+    components, but not for the stiff wheel spin (|hJ| up to ~100 near standstill): measured
+    3.7 % off in d/d(mass) of tests/test_dynamics.py's 60-step open-loop KPI at h = 7.5 ms, see
+    tests/test_dynamics.py for the closed-loop case. Opt in per integrator
+    (`Ros2(frozen_jacobian=True)`); reverse mode is then cheaper to compile and run.
+    """
+    p = params
+    px, py = p.geometry.positions()
+    dt = y0.dtype
+    ones4, zeros4 = jnp.ones(4, dtype=dt), jnp.zeros(4, dtype=dt)
+    om = y0[3:]
+    prim = (y0[0] * ones4, y0[1] * ones4, y0[2] * ones4, om)
+
+    def kin(vx4, vy4, r4, om_):
+        return _kinematics4(p, forces.steer, vx4, vy4, r4, om_)
+
+    (alpha, slip), kin_lin = jax.linearize(kin, *prim)
+    eye = jnp.eye(4, dtype=dt)
+    d_alpha, d_slip = jax.vmap(kin_lin)(*(eye[:, j : j + 1] * ones4 for j in range(4)))
+    (fx, fy), tire_lin = jax.linearize(lambda a, s: _tire.forces_at(forces.fits, a, s), alpha, slip)
+    fx_a, fy_a = tire_lin(ones4, zeros4)
+    fx_s, fy_s = tire_lin(zeros4, ones4)
+    (t_brake, t_rr), (dtb, dtrr) = jax.jvp(
+        lambda o: _resisting(p, forces.fz, forces.p_brake, o), (om,), (ones4,)
+    )
+    w0 = _wheel(fx, fy, forces.steer, t_brake, t_rr)
+
+    sg = jax.lax.stop_gradient if frozen else (lambda x: x)
+    cs, sn = jnp.cos(forces.steer), jnp.sin(forces.steer)
+    dfx = sg(fx_a * d_alpha + fx_s * d_slip)  # (4 directions, 4 wheels)
+    dfy = sg(fy_a * d_alpha + fy_s * d_slip)
+    on_spin = jnp.zeros((4, 1), dtype=dt).at[3].set(1.0)
+    dtb, dtrr = sg(on_spin * dtb), sg(on_spin * dtrr)
     # guard: a wheel whose own-spin derivative is positive (tire past its peak) gets a modified
-    # dF_x/dω that makes it 0, so I − γhJ stays regular (W-method: the order is kept)
+    # dF_x/dω that makes it 0, so I − γhW stays regular (W-method: the order is kept)
     m, izz, jw = p.mass, p.izz, p.j_wheel
-    d_own = -(dw.t_brake[3] + dw.t_rr[3] + p.r_eff * dw.fx[3]) / jw
-    e = jnp.maximum(d_own, 0.0) * jw / p.r_eff
-    cs, sn = jnp.cos(steer), jnp.sin(steer)
-    dw = eqx.tree_at(
-        lambda d: (d.fx, d.fxb, d.fyb),
-        dw,
-        (dw.fx.at[3].add(e), dw.fxb.at[3].add(e * cs), dw.fyb.at[3].add(e * sn)),
+    d_own = -(dtb[3] + dtrr[3] + p.r_eff * dfx[3]) / jw
+    e = sg(jnp.maximum(d_own, 0.0) * jw / p.r_eff)
+    dfx = dfx.at[3].add(e)
+    dw = _Wheel(
+        fx=dfx, fy=dfy, fxb=dfx * cs - dfy * sn, fyb=dfx * sn + dfy * cs, t_brake=dtb, t_rr=dtrr
     )
 
-    # Jacobian, 7x7: columns vx, vy, r from the first three directions, ω_i from the fourth
+    # W, 7x7 in arrow form: columns vx, vy, r from the first three directions, ω_i from the 4th
     d_ax = jnp.sum(dw.fxb, axis=1) / m  # (4 dirs,)
     d_ay = jnp.sum(dw.fyb, axis=1) / m
     d_yaw = jnp.sum(px * dw.fyb - py * dw.fxb, axis=1) / izz
     d_om = -(dw.t_brake + dw.t_rr + p.r_eff * dw.fx) / jw  # (4 dirs, 4 wheels)
-    vx, vy, r = state.vx, state.vy, state.r
-    drag0, ddrag = _drag(p, vx)
-    zero = jnp.zeros((), dtype=y0.dtype)
+    vx, vy, r = sg(y0[0]), sg(y0[1]), sg(y0[2])
+    drag0, ddrag = _drag(p, y0[0])
+    ddrag = sg(ddrag)
+    zero = jnp.zeros((), dtype=dt)
     body_body = jnp.stack(
         [
             d_ax[:3] + jnp.stack([-ddrag / m, r, vy]),
@@ -712,54 +814,181 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
         ]
     )
     body_wheel = jnp.stack([dw.fxb[3] / m, dw.fyb[3] / m, (px * dw.fyb[3] - py * dw.fxb[3]) / izz])
-    jac = (body_body, body_wheel, d_om[:3].T, d_om[3])  # arrow structure: wheel block diagonal
-
-    def lin_w(w, z):
-        """w + dW·z for a 7-vector z (per wheel: z[0:3] body, z[3+i] own spin)."""
-        zw = jnp.concatenate([jnp.broadcast_to(z[:3, None], (3, 4)), z[None, 3:]])
-        return jax.tree_util.tree_map(lambda q, dq: q + jnp.sum(dq * zw, axis=0), w, dw)
-
+    jac = sg((body_body, body_wheel, d_om[:3].T, d_om[3]))  # wheel block diagonal
     f0 = _rates(p, y0, w0, t_wheel, drag0)
-    if p.integrator == "euler":
-        k1 = _solve_arrow(jac, h, f0)
-        delta = h * k1
-        w1 = lin_w(w0, delta)
-        drag1 = drag0 + ddrag * delta[0]
-    else:  # ROS2 (Verwer et al. 1999), gamma = 1 + 1/sqrt(2)
-        gh = _ROS2_GAMMA * h
-        k1 = _solve_arrow(jac, gh, f0)
-        y_star = y0 + h * k1
-        w_star = forces(y_star)
-        drag_star, _ = _drag(p, y_star[0])
-        k2 = _solve_arrow(jac, gh, _rates(p, y_star, w_star, t_wheel, drag_star) - 2 * k1)
-        delta = h * (1.5 * k1 + 0.5 * k2)
-        # applied (substep-mean) forces: Δ/h = ½[f(y0) + γhJk1] + ½[f(y*) + γhJk2]
-        wa, wb = lin_w(w0, gh * k1), lin_w(w_star, gh * k2)
-        w1 = jax.tree_util.tree_map(lambda a, b: 0.5 * (a + b), wa, wb)
-        drag1 = 0.5 * (drag0 + drag_star + ddrag * gh * (k1[0] + k2[0]))
-    y1 = y0 + delta
-    ax1 = (jnp.sum(w1.fxb) - drag1) / m
-    ay1 = jnp.sum(w1.fyb) / m
-    yaw_acc1 = jnp.sum(px * w1.fyb - py * w1.fxb) / izz
+    return Linearisation(w0=w0, dw=dw, jac=jac, f0=f0, drag0=drag0, ddrag=ddrag)
 
-    # energy bookkeeping with substep-average velocities
+
+class Increment(eqx.Module):
+    """What an integrator step returns: `delta` (7,) the velocity increment over the substep,
+    `applied` the per-wheel forces it applied (substep mean, for the energy bookkeeping and the
+    accelerations), `drag` [N] the drag it applied."""
+
+    delta: Array
+    applied: _Wheel
+    drag: Array
+
+
+# --- integrators ------------------------------------------------------------------------------
+
+
+class Integrator(eqx.Module):
+    """A linearly implicit one-step scheme for the 7 velocity states (module docstring).
+
+    `step(lin, rates, h)` advances by h [s] from the `Linearisation` `lin` at y0, calling
+    `rates(dy) -> (f(y0 + dy), wheel forces, drag)` for any further stage it needs.
+    `frozen_jacobian` (static, default False): hold W constant under differentiation
+    (`linearise`). Instances with equal settings compare and hash equal (they are static in
+    `PlantParams`, so they key the compilation cache).
+    """
+
+    frozen_jacobian: bool = eqx.field(static=True, default=False)
+    name: ClassVar[str]
+
+    def step(self, lin: Linearisation, rates, h) -> Increment:
+        raise NotImplementedError
+
+
+class LinearlyImplicitEuler(Integrator):
+    """First order: (I − hW)Δ = h f(y0) ("euler" in configuration files)."""
+
+    name: ClassVar[str] = "euler"
+
+    def step(self, lin: Linearisation, rates, h) -> Increment:
+        k1 = lin.solve(h, lin.f0)
+        delta = h * k1
+        return Increment(
+            delta=delta,
+            applied=lin.forces_along(lin.w0, delta),
+            drag=lin.drag0 + lin.ddrag * delta[0],
+        )
+
+
+class Ros2(Integrator):
+    """ROS2 (Verwer, Spee, Blom, Hundsdorfer 1999), γ = 1 + 1/√2, second order and L-stable for
+    any W ("ros2" in configuration files; the default):
+    (I − γhW)k₁ = f(y0), (I − γhW)k₂ = f(y0 + hk₁) − 2k₁, Δ = h(3/2 k₁ + 1/2 k₂).
+    Applied forces: Δ/h = ½[f(y0) + γhWk₁] + ½[f(y*) + γhWk₂]."""
+
+    name: ClassVar[str] = "ros2"
+
+    def step(self, lin: Linearisation, rates, h) -> Increment:
+        gh = _ROS2_GAMMA * h
+        k1 = lin.solve(gh, lin.f0)
+        f_star, w_star, drag_star = rates(h * k1)  # at y* = y0 + hk₁
+        k2 = lin.solve(gh, f_star - 2 * k1)
+        delta = h * (1.5 * k1 + 0.5 * k2)
+        wa, wb = lin.forces_along(lin.w0, gh * k1), lin.forces_along(w_star, gh * k2)
+        applied = jax.tree_util.tree_map(lambda a, b: 0.5 * (a + b), wa, wb)
+        drag = 0.5 * (lin.drag0 + drag_star + lin.ddrag * gh * (k1[0] + k2[0]))
+        return Increment(delta=delta, applied=applied, drag=drag)
+
+
+INTEGRATORS = {"ros2": Ros2, "euler": LinearlyImplicitEuler}
+"""Integrator classes by their configuration name (`integrator_from` maps a name)."""
+
+
+def integrator_from(value: Integrator | str, what: str = "integrator") -> Integrator:
+    """An `Integrator` instance from an instance or a configuration name ("ros2", "euler")."""
+    if isinstance(value, Integrator):
+        return value
+    if isinstance(value, str) and value in INTEGRATORS:
+        return INTEGRATORS[value]()
+    raise UserError(f"{what} must be one of {tuple(INTEGRATORS)} or an Integrator, got {value!r}")
+
+
+# --- one substep: the stages in order ----------------------------------------------------------
+
+
+class EnergyFlows(eqx.Module):
+    """Loss and battery powers [W] of one substep, evaluated with the applied forces and the
+    substep-average velocities (module docstring, Energy bookkeeping): totals over the wheels,
+    except `p_gb` per wheel is summed too."""
+
+    p_batt: Array
+    p_slip: Array
+    p_aero: Array
+    p_rr: Array
+    p_brake: Array
+    p_gb: Array
+    p_motor: Array
+
+
+def energy_flows(
+    params: PlantParams, steer, y0: Array, y1: Array, inc: Increment, motor: MotorOutput
+) -> EnergyFlows:
+    p = params
+    px, py = p.geometry.positions()
+    w1 = inc.applied
     ya = 0.5 * (y0 + y1)
     vxa, vya, ra, oma = ya[0], ya[1], ya[2], ya[3:]
     c, s = jnp.cos(steer), jnp.sin(steer)
     vix, viy = vxa - ra * py, vya + ra * px
     v_long, v_lat = vix * c + viy * s, -vix * s + viy * c
     p_slip = w1.fx * (p.r_eff * oma - v_long) - w1.fy * v_lat
-    p_mech = t_m * p.gear * oma
-    p_gb = p_mech - t_wheel * oma
+    p_mech = motor.t_m * p.gear * oma
+    p_gb = p_mech - motor.t_wheel * oma
     p_batt = jnp.where(p_mech >= 0.0, p_mech / p.eta_m, p_mech * p.eta_m)
     p_motor = p_batt - p_mech
+    return EnergyFlows(
+        p_batt=jnp.sum(p_batt),
+        p_slip=jnp.sum(p_slip),
+        p_aero=inc.drag * vxa,
+        p_rr=jnp.sum(w1.t_rr * oma),
+        p_brake=jnp.sum(w1.t_brake * oma),
+        p_gb=jnp.sum(p_gb),
+        p_motor=jnp.sum(p_motor),
+    )
 
-    # positions: trapezoidal rule on the ground-frame velocities
+
+def pose_update(state: PlantState, y0: Array, y1: Array, h):
+    """(x, y, ψ) after the substep: trapezoidal rule on the ground-frame velocities."""
+    ra = 0.5 * (y0[2] + y1[2])
     psi1 = state.psi + h * ra
     cp0, sp0 = jnp.cos(state.psi), jnp.sin(state.psi)
     cp1, sp1 = jnp.cos(psi1), jnp.sin(psi1)
     x1 = state.x + 0.5 * h * (y0[0] * cp0 - y0[1] * sp0 + y1[0] * cp1 - y1[1] * sp1)
     yy1 = state.y + 0.5 * h * (y0[0] * sp0 + y0[1] * cp0 + y1[0] * sp1 + y1[1] * cp1)
+    return x1, yy1, psi1
+
+
+def substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, h):
+    """One implicit substep of h [s] of one vehicle, with the wheel angles `steer` (4,) [rad].
+
+    Stages, in order (compare mjx `forward`, diffrax `step`):
+
+    1. `wheel_loads` from the lagged accelerations (module docstring, Loads);
+    2. `motor_stage`: limits, lag and gearbox;
+    3. `WheelForces.at_loads`: the tire's load fits, once for the substep;
+    4. `linearise`: f(y0) and W;
+    5. `params.integrator.step` (`Ros2` by default): the velocity increment and the forces it
+       applied;
+    6. accelerations from the applied forces, `energy_flows`, `pose_update`.
+
+    Returns the new `PlantState` and a dict of the substep's per-wheel outputs.
+    """
+    p = params
+    px, py = p.geometry.positions()
+    y0 = jnp.concatenate([jnp.stack([state.vx, state.vy, state.r]), state.omega])
+    fz = wheel_loads(p, state.vx, state.ax, state.ay)
+    motor = motor_stage(p, state, inputs.torque, h)
+    forces = WheelForces.at_loads(p, fz, steer, inputs.brake)
+    lin = linearise(p, forces, y0, motor.t_wheel, p.integrator.frozen_jacobian)
+
+    def rates(dy):
+        y = y0 + dy
+        w = forces(y)
+        drag, _ = _drag(p, y[0])
+        return _rates(p, y, w, motor.t_wheel, drag), w, drag
+
+    inc = p.integrator.step(lin, rates, h)
+    y1 = y0 + inc.delta
+    w1 = inc.applied
+    ax1 = (jnp.sum(w1.fxb) - inc.drag) / p.mass
+    ay1 = jnp.sum(w1.fyb) / p.mass
+    yaw_acc1 = jnp.sum(px * w1.fyb - py * w1.fxb) / p.izz
+    pw = energy_flows(p, steer, y0, y1, inc, motor)
+    x1, yy1, psi1 = pose_update(state, y0, y1, h)
 
     new = PlantState(
         x=x1,
@@ -769,23 +998,23 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
         vy=y1[1],
         r=y1[2],
         omega=y1[3:],
-        motor_torque=t_m,
+        motor_torque=motor.t_m,
         ax=ax1,
         ay=ay1,
-        e_batt=state.e_batt + h * jnp.sum(p_batt),
-        e_slip=state.e_slip + h * jnp.sum(p_slip),
-        e_aero=state.e_aero + h * drag1 * vxa,
-        e_rr=state.e_rr + h * jnp.sum(w1.t_rr * oma),
-        e_brake=state.e_brake + h * jnp.sum(w1.t_brake * oma),
-        e_gb=state.e_gb + h * jnp.sum(p_gb),
-        e_motor=state.e_motor + h * jnp.sum(p_motor),
+        e_batt=state.e_batt + h * pw.p_batt,
+        e_slip=state.e_slip + h * pw.p_slip,
+        e_aero=state.e_aero + h * pw.p_aero,
+        e_rr=state.e_rr + h * pw.p_rr,
+        e_brake=state.e_brake + h * pw.p_brake,
+        e_gb=state.e_gb + h * pw.p_gb,
+        e_motor=state.e_motor + h * pw.p_motor,
     )
     extra = dict(
         fz=fz,
         fx=w1.fx,
         fy=w1.fy,
-        motor_torque=t_m,
-        wheel_torque=t_wheel,
+        motor_torque=motor.t_m,
+        wheel_torque=motor.t_wheel,
         brake_torque=w1.t_brake,
         yaw_acc=yaw_acc1,
     )
@@ -810,22 +1039,14 @@ def step(
     steer = wheel_steer(p.steering, inputs.steer)
 
     def body(st, _):
-        return _substep(p, st, inputs, steer, h)
+        return substep(p, st, inputs, steer, h)
 
     new, extras = jax.lax.scan(body, state, None, length=p.n_substeps)
     last = jax.tree_util.tree_map(lambda a: a[-1], extras)
 
     # end-of-step kinematics (slip angle and ratio at the new state, as the sensors see them)
-    _, (alpha, slip) = _wheel_forces(
-        p,
-        last["fz"],
-        steer,
-        inputs.brake,
-        new.vx * jnp.ones(4, dtype=new.vx.dtype),
-        new.vy * jnp.ones(4, dtype=new.vx.dtype),
-        new.r * jnp.ones(4, dtype=new.vx.dtype),
-        new.omega,
-    )
+    ones4 = jnp.ones(4, dtype=new.vx.dtype)
+    alpha, slip = _kinematics4(p, steer, new.vx * ones4, new.vy * ones4, new.r * ones4, new.omega)
     dt_ = p.n_substeps * h
     out = PlantOutput(
         fz=last["fz"],

@@ -145,8 +145,132 @@ def _n_steps(config: SimConfig, period: float) -> int:
     return max(1, int(round(config.duration / period)))
 
 
+def n_periods(config: SimConfig, period: float) -> int:
+    """Number of controller periods of `period` [s] that `simulate` runs for `config`."""
+    return _n_steps(config, period)
+
+
+class DelayLine(eqx.Module):
+    """Static plan of the sensor-to-motor delay `SimConfig.delay` = n·f + δ (module
+    docstring): `n_lag` = n whole periods, `rem` = δ [s], `split` = δ > 0 (two plant calls per
+    period), `n_hist` commands kept (newest first)."""
+
+    n_lag: int = eqx.field(static=True)
+    rem: float = eqx.field(static=True)
+    split: bool = eqx.field(static=True)
+    n_hist: int = eqx.field(static=True)
+
+    @classmethod
+    def plan(cls, delay: float, period: float) -> DelayLine:
+        n_lag = int(math.floor(delay / period + 1e-9))
+        rem = delay - n_lag * period
+        return cls(n_lag=n_lag, rem=rem, split=rem > 1e-9 * period, n_hist=n_lag + 2)
+
+
+def measure(ps: _dyn.PlantState, steer_wheel, config: SimConfig, key, k) -> _ctl.Measurement:
+    """The controller's measurement of the plant state (stage 2 of a period): perfect, plus
+    `SimConfig.noise` (independent normal draws per period from `key` folded with `k`)."""
+    meas = _ctl.Measurement(
+        vx=ps.vx, vy=ps.vy, r=ps.r, omega=ps.omega, ax=ps.ax, ay=ps.ay, steer_wheel=steer_wheel
+    )
+    if not any(s > 0 for s in config.noise):
+        return meas
+    noise_std = jnp.asarray(config.noise, dtype=float)
+    z = jax.random.normal(jax.random.fold_in(key, k), (9,), dtype=noise_std.dtype)
+    return _ctl.Measurement(
+        vx=meas.vx + noise_std[0] * z[0],
+        vy=meas.vy + noise_std[0] * z[1],
+        r=meas.r + noise_std[1] * z[2],
+        omega=meas.omega + noise_std[2] * z[3:7],
+        ax=meas.ax + noise_std[3] * z[7],
+        ay=meas.ay + noise_std[3] * z[8],
+        steer_wheel=meas.steer_wheel,
+    )
+
+
+def actuate(pp: PlantParams, ps: _dyn.PlantState, cmd: _drv.DriverCommand, hist, line, period):
+    """The plant over one period with the delayed commands (stage 4): the command of period
+    k − n − 1 for the first δ, that of period k − n for the rest (`DelayLine`)."""
+
+    def plant(st, torque, dt):
+        inp = _dyn.PlantInput(steer=cmd.steer_wheel, torque=torque, brake=cmd.brake_pressure)
+        return _dyn.step(pp, st, inp, dt)
+
+    if line.split:
+        ps_mid, _ = plant(ps, hist[line.n_lag + 1], line.rem)
+        return plant(ps_mid, hist[line.n_lag], period - line.rem)
+    return plant(ps, hist[line.n_lag], period)
+
+
+def keep_finite(new: _dyn.PlantState, old: _dyn.PlantState):
+    """(state, ok): `new` if all its leaves are finite, else `old` (stage 5: NaN guard)."""
+    ok = _finite_tree(new)
+    return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old), ok
+
+
+def status_flags(flags, alloc_status, ps_new: _dyn.PlantState, ok) -> Array:
+    """`flags` with this period's `Status` bits added (stage 6)."""
+    beta = jnp.arctan2(ps_new.vy, jnp.maximum(jnp.abs(ps_new.vx), 0.5))
+    spun = (jnp.abs(beta) > SPIN_BETA) | (jnp.abs(ps_new.r) > SPIN_YAW)
+    st = alloc_status
+    flags = flags | jnp.where(st != 0, int(Status.FALLBACK), 0)
+    flags = flags | jnp.where((st & int(AllocStatus.FAILED)) != 0, int(Status.INFEASIBLE), 0)
+    flags = flags | jnp.where(spun, int(Status.SPUN_OUT), 0)
+    return flags | jnp.where(ok, 0, int(Status.NUMERICAL))
+
+
+def record(t, pp: PlantParams, ps_new, pout, cmd, cout, distance) -> _kpis.Trace:
+    """One row of the trace (stage 7), at the end of the period t [s]."""
+    mu_x = _tire.mux(pp.tire, pout.fz) * pp.mu_road
+    mu_y = _tire.muy(pp.tire, pout.fz) * pp.mu_road
+    cap_x = jnp.maximum(mu_x * pout.fz, 1.0)
+    cap_y = jnp.maximum(mu_y * pout.fz, 1.0)
+    util = safe_norm(pout.fx / cap_x, pout.fy / cap_y)
+    return _kpis.Trace(
+        t=t,
+        x=ps_new.x,
+        y=ps_new.y,
+        psi=ps_new.psi,
+        vx=ps_new.vx,
+        vy=ps_new.vy,
+        r=ps_new.r,
+        ax=ps_new.ax,
+        ay=ps_new.ay,
+        distance=distance,
+        steer_wheel=cmd.steer_wheel,
+        delta=0.5 * (pout.steer[0] + pout.steer[1]),  # the plant's front wheel angles
+        r_ref=cout.r_ref,
+        r_des=cout.r_des,
+        torque=cout.torque,
+        lb=cout.lb,
+        ub=cout.ub,
+        fz=pout.fz,
+        fx=pout.fx,
+        fy=pout.fy,
+        alpha=pout.alpha,
+        slip=pout.slip,
+        utilisation=util,
+        power=pout.p_batt,
+        energy=ps_new.e_batt,
+        pedal=cmd.pedal,
+        brake_pressure=cmd.brake_pressure,
+        target_speed=cmd.target_speed,
+        alloc_status=cout.status,
+    )
+
+
 def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
-    """Simulate ONE scenario (pure; vmap or use `simulate_batch` for many)."""
+    """Simulate ONE scenario (pure; vmap or use `simulate_batch` for many).
+
+    One controller period (`period_step`, a `lax.scan` body) runs these stages in order:
+    1. driver (`driver.step`): pedal, brake pressure, steering-wheel angle;
+    2. `measure`: sensors (+ noise);
+    3. controller (`controller.step`): yaw reference, PI, tire estimates, bounds, allocator;
+    4. `actuate`: delay line and plant (`dynamics.step`, n_substeps implicit substeps);
+    5. `keep_finite`: the NaN guard;
+    6. distance and `status_flags`;
+    7. `record`: the trace row. KPIs are computed once from the whole trace.
+    """
     if config is None:
         config = SimConfig()
     cp = scenario.controller
@@ -155,20 +279,15 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
     pp = eqx.tree_at(lambda p: p.mu_road, scenario.plant, scenario.plant.mu_road * man.mu_road)
     period = cp.period
     n_steps = _n_steps(config, period)
-    n_lag = int(math.floor(config.delay / period + 1e-9))
-    rem = config.delay - n_lag * period
-    split = rem > 1e-9 * period
-    n_hist = n_lag + 2
+    line = DelayLine.plan(config.delay, period)
     key = jax.random.key(scenario.seed)
-    noise_std = jnp.asarray(config.noise, dtype=float)
-    use_noise = any(s > 0 for s in config.noise)
 
     plant0 = _dyn.PlantState.initial(man.v0, params=pp)
     carry0 = _Carry(
         plant=plant0,
         ctrl=_ctl.ControllerState.initial(),
         drv=_drv.DriverState.initial(),
-        cmd_hist=jnp.zeros((n_hist, 4)),
+        cmd_hist=jnp.zeros((line.n_hist, 4)),
         distance=jnp.zeros(()),
         flags=jnp.zeros((), dtype=jnp.int32),
     )
@@ -180,27 +299,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
         drv_state, cmd = _drv.step(
             scenario.driver, carry.drv, man, t, ps.x, ps.y, ps.psi, speed, period
         )
-        meas = _ctl.Measurement(
-            vx=ps.vx,
-            vy=ps.vy,
-            r=ps.r,
-            omega=ps.omega,
-            ax=ps.ax,
-            ay=ps.ay,
-            steer_wheel=cmd.steer_wheel,
-        )
-        if use_noise:
-            kk = jax.random.fold_in(key, k)
-            z = jax.random.normal(kk, (9,), dtype=noise_std.dtype)
-            meas = _ctl.Measurement(
-                vx=meas.vx + noise_std[0] * z[0],
-                vy=meas.vy + noise_std[0] * z[1],
-                r=meas.r + noise_std[1] * z[2],
-                omega=meas.omega + noise_std[2] * z[3:7],
-                ax=meas.ax + noise_std[3] * z[7],
-                ay=meas.ay + noise_std[3] * z[8],
-                steer_wheel=meas.steer_wheel,
-            )
+        meas = measure(ps, cmd.steer_wheel, config, key, k)
         ctrl_state, cout = _ctl.step(
             cp,
             carry.ctrl,
@@ -211,66 +310,12 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
             allocator_config=config.allocator,
         )
         hist = jnp.concatenate([cout.torque[None], carry.cmd_hist[:-1]], axis=0)
-
-        def plant(st, torque, dt):
-            inp = _dyn.PlantInput(steer=cmd.steer_wheel, torque=torque, brake=cmd.brake_pressure)
-            return _dyn.step(pp, st, inp, dt)
-
-        if split:
-            ps_mid, _ = plant(ps, hist[n_lag + 1], rem)
-            ps_new, pout = plant(ps_mid, hist[n_lag], period - rem)
-        else:
-            ps_new, pout = plant(ps, hist[n_lag], period)
-        ok = _finite_tree(ps_new)
-        ps_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), ps_new, ps)
-
+        ps_new, pout = actuate(pp, ps, cmd, hist, line, period)
+        ps_new, ok = keep_finite(ps_new, ps)
         speed_new = safe_norm(ps_new.vx, ps_new.vy)
         distance = carry.distance + 0.5 * (speed + speed_new) * period
-        beta = jnp.arctan2(ps_new.vy, jnp.maximum(jnp.abs(ps_new.vx), 0.5))
-        spun = (jnp.abs(beta) > SPIN_BETA) | (jnp.abs(ps_new.r) > SPIN_YAW)
-        st = cout.status
-        flags = carry.flags
-        flags = flags | jnp.where(st != 0, int(Status.FALLBACK), 0)
-        flags = flags | jnp.where((st & int(AllocStatus.FAILED)) != 0, int(Status.INFEASIBLE), 0)
-        flags = flags | jnp.where(spun, int(Status.SPUN_OUT), 0)
-        flags = flags | jnp.where(ok, 0, int(Status.NUMERICAL))
-
-        mu_x = _tire.mux(pp.tire, pout.fz) * pp.mu_road
-        mu_y = _tire.muy(pp.tire, pout.fz) * pp.mu_road
-        cap_x = jnp.maximum(mu_x * pout.fz, 1.0)
-        cap_y = jnp.maximum(mu_y * pout.fz, 1.0)
-        util = safe_norm(pout.fx / cap_x, pout.fy / cap_y)
-        rec = _kpis.Trace(
-            t=t + period,
-            x=ps_new.x,
-            y=ps_new.y,
-            psi=ps_new.psi,
-            vx=ps_new.vx,
-            vy=ps_new.vy,
-            r=ps_new.r,
-            ax=ps_new.ax,
-            ay=ps_new.ay,
-            distance=distance,
-            steer_wheel=cmd.steer_wheel,
-            delta=0.5 * (pout.steer[0] + pout.steer[1]),  # the plant's front wheel angles
-            r_ref=cout.r_ref,
-            r_des=cout.r_des,
-            torque=cout.torque,
-            lb=cout.lb,
-            ub=cout.ub,
-            fz=pout.fz,
-            fx=pout.fx,
-            fy=pout.fy,
-            alpha=pout.alpha,
-            slip=pout.slip,
-            utilisation=util,
-            power=pout.p_batt,
-            energy=ps_new.e_batt,
-            pedal=cmd.pedal,
-            brake_pressure=cmd.brake_pressure,
-            target_speed=cmd.target_speed,
-            alloc_status=st,
-        )
+        flags = status_flags(carry.flags, cout.status, ps_new, ok)
+        rec = record(t + period, pp, ps_new, pout, cmd, cout, distance)
         new = _Carry(
             plant=ps_new,
             ctrl=ctrl_state,
