@@ -6,6 +6,11 @@ and exits with status 2, without a traceback.
 
 float64: JAX enables it only globally, so the library never does. Subcommands that need it
 accept `--x64`, which `main` applies here, at the application entry point.
+
+Compilation cache: compiled programs are kept between runs in `~/.cache/tvsjax/jax` (or
+`$XDG_CACHE_HOME/tvsjax/jax`), so a repeated job does not compile again; `--no-compile-cache`
+or `TVSJAX_COMPILATION_CACHE=0` switches it off, `TVSJAX_COMPILATION_CACHE=DIR` moves it
+(`tvsjax._progress.enable_compilation_cache`).
 """
 
 from __future__ import annotations
@@ -43,6 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run JAX in float64 (slower; default float32). Applies to the whole command.",
     )
+    parser.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not keep compiled programs in the user cache (~/.cache/tvsjax/jax; "
+        "or set TVSJAX_COMPILATION_CACHE=0)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for modname in _SUBCOMMANDS:
@@ -58,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    if not args.no_compile_cache:
+        from tvsjax._progress import enable_compilation_cache
+
+        enable_compilation_cache()
     try:
         rc = args.func(args)
     except UserError as exc:
