@@ -79,17 +79,22 @@ $$(I - \gamma hJ)k_1 = f(y_n),\quad (I - \gamma hJ)k_2 = f(y_n + hk_1) - 2k_1,\q
 y_{n+1} = y_n + \tfrac32hk_1 + \tfrac12hk_2,$$
 
 with $J = \partial f/\partial y$ the Jacobian of the tire, brake, rolling-resistance, drag and
-Coriolis terms at fixed loads and motor torques. $J$ is built from 4 forward-mode JVPs
-(`jax.linearize`) of the per-wheel force function, with tangents $\partial/\partial v_x$,
-$\partial/\partial v_y$, $\partial/\partial r$ and $\partial/\partial\omega_i$ (each wheel's
-forces depend only on its own ω, so one tangent gives all four diagonal entries), assembled into
-7×7 and factorised once (LU) for both stages. Why: no explicit method is usable (above); the
-linearly implicit schemes need no Newton iteration (fixed cost, differentiable, vmap-friendly);
-ROS2 is L-stable and second order for *any* matrix J (a W-method), so the guard below does not
-cost accuracy. Per substep: 2 force evaluations + 4 tangents + one 7×7 LU. `integrator="euler"`
-selects the first-order linearly implicit Euler method ($(I - hJ)\Delta = hf$), ~20 % cheaper
-and less accurate (kept for comparison). Guard: a positive wheel diagonal (tire past its peak,
-$\partial F_x/\partial S < 0$, a spinning wheel) is removed from $J$ (that part is then
+Coriolis terms at fixed loads and motor torques (`linearise`). Each wheel's tire force
+depends on the velocity states only through its slip angle and slip ratio, so $J$ comes from
+the tire's partials $\partial(F_x, F_y)/\partial(\alpha, S)$ (two forward-mode tangents of
+`tire.forces_at`, the load fits evaluated once per substep) chained with the kinematic partials
+$\partial(\alpha, S)/\partial(v_x, v_y, r, \omega_i)$ (four tangents of the cheap kinematics;
+each wheel depends only on its own ω, so one tangent gives all four diagonal entries), assembled
+into 7×7 in arrow form and solved by a Schur complement for both stages. Why: no explicit
+method is usable (above); the linearly implicit schemes need no Newton iteration (fixed cost,
+differentiable, vmap-friendly); ROS2 is L-stable and second order for *any* matrix J (a
+W-method), so the guard below does not cost accuracy. Per substep: 2 force evaluations + 2 tire
+tangents + one arrow solve per stage. The scheme is an `Integrator` object (`Ros2`, default;
+`LinearlyImplicitEuler`, first order, ~20 % cheaper and less accurate, kept for comparison);
+configuration files name them "ros2" and "euler" (`INTEGRATORS`, `integrator_from`). The
+substep is a sequence of named stages (`substep`: loads, motors, wheel-force model,
+linearisation, integrator step, energy, pose). Guard: a positive wheel diagonal (tire past its
+peak, $\partial F_x/\partial S < 0$, a spinning wheel) is removed from $J$ (that part is then
 explicit) so $I - \gamma hJ$ never becomes singular. Positions and heading use the trapezoidal
 rule on the velocities. The loads, lagged by one substep, and the piecewise motor limits make
 the overall convergence first order in h with a small constant.
@@ -108,6 +113,12 @@ applied in the substep ($\Delta/h = \tfrac12[f(y_n) + \gamma hJk_1] + \tfrac12[f
 \gamma hJk_2]$, i.e. the mean of the two linearised stage forces) and the substep-average
 velocities, so $E_{batt} = \Delta E_{kin} + E_{slip} + E_{aero} + E_{rr} + E_{brake} + E_{gb} +
 E_{motor}$ holds up to the second-order work of the discretised Coriolis terms (tested).
+
+**Derivatives.** `jax.grad` and `jax.jvp` through `step` give the exact derivative of the
+discrete map that is run, W included (tests/test_dynamics.py, tests/test_simulate.py check
+them against central differences). `Ros2(frozen_jacobian=True)` holds W constant instead (the
+derivative of the same W-method with W frozen; cheaper reverse mode, but 1–4 % off the exact
+derivative on the closed-loop gradient test, because the wheel spin is stiff; see `linearise`).
 """
 
 from __future__ import annotations
