@@ -7,8 +7,10 @@ manoeuvre set (constant-velocity turns, step steer, skidpad, acceleration, braki
   `simulate_batch` with the differentiable allocator, as controller periods × scenarios per
   second ("car-steps/s"; each period is `PlantParams.n_substeps` plant substeps, so plant
   steps/s is that times larger);
-- (a) the NumPy plant + tire step (`experiments/numpy_plant.py`), vectorised over scenarios,
-  driven open loop with the same number of plant steps, when that module exists;
+- (a) the whole closed loop in NumPy (`experiments/numpy_closed_loop.py`: driver, controller,
+  the allocator's closed-form solver, plant), vectorised over scenarios, in the SAME dtype as
+  the JAX run, and the ratio JAX / NumPy of car-steps/s measured in this run; and the NumPy
+  plant alone (`experiments/numpy_plant.py`, open loop, same dtype) for reference;
 - (b) the validation path: the same closed loop with the exact qpsolvers allocator called for
   each scenario and controller step through `jax.pure_callback` (`Allocation.EXACT`);
 - the peak resident memory of the process.
@@ -73,7 +75,7 @@ def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE):
     out = []
     for b in batches:
         sc = scenario_batch(b, duration)
-        n_periods = sim._n_steps(cfg, sc.controller.period)
+        n_periods = sim.n_periods(cfg, float(sc.controller.period))
         compile_s, run_s = _time(lambda sc=sc: sim.simulate_batch(sc, cfg), repeats)
         res = sim.simulate_batch(sc, cfg)
         steps = b * n_periods
@@ -95,16 +97,46 @@ def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE):
     return out
 
 
-def bench_numpy(batches, duration, repeats):
-    """The NumPy plant + tire step (one controller period = n_substeps plant substeps),
-    vectorised over scenarios, open loop with constant inputs (no controller)."""
-    path = HERE / "numpy_plant.py"
-    spec = importlib.util.spec_from_file_location("numpy_plant", path)
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def jax_dtype():
+    return np.dtype(jax.numpy.zeros(()).dtype)
+
+
+def bench_numpy_loop(batches, duration, repeats):
+    """The whole closed loop in NumPy, vectorised over scenarios, in the JAX run's dtype."""
+    mod = _load("numpy_closed_loop")
+    n_periods = max(1, int(round(duration / 0.015)))
+    out = []
+    for b in batches:
+        loop = mod.NumpyClosedLoop(scenario_batch(b, duration), dtype=jax_dtype())
+        # cap the NumPy work per measurement; the rate does not depend on the run length
+        steps = min(n_periods, max(3, 4000 // b))
+        times = []
+        for _ in range(max(1, repeats)):
+            t0 = time.perf_counter()
+            loop.run(steps)
+            times.append(time.perf_counter() - t0)
+        t = statistics.median(times)
+        out.append({"batch": b, "periods": steps, "run_s": t, "car_steps_per_s": b * steps / t,
+                    "dtype": str(jax_dtype())})  # fmt: skip
+        print(f"  numpy loop     B={b:5d}: {b * steps / t:12.0f} car-steps/s (whole loop)")
+    return out
+
+
+def bench_numpy(batches, duration, repeats):
+    """The NumPy plant + tire step (one controller period = n_substeps plant substeps),
+    vectorised over scenarios, open loop with constant inputs (no controller), same dtype."""
+    mod = _load("numpy_plant")
     from tvsjax import dynamics
 
-    plant = mod.NumpyPlant(dynamics.PlantParams.per22())
+    dt = jax_dtype()
+    plant = mod.NumpyPlant(dynamics.PlantParams.per22(), dtype=dt)
     n_periods = max(1, int(round(duration / 0.015)))
     out = []
     for b in batches:
@@ -112,7 +144,7 @@ def bench_numpy(batches, duration, repeats):
         steps = min(n_periods, max(5, 20000 // b))
 
         def go(b=b, steps=steps):
-            st = mod.initial(b, 10.0)
+            st = mod.initial(b, 10.0, dtype=dt)
             for _ in range(steps):
                 st = plant.step(st, np.full(b, 0.2), np.full((b, 4), 10.0), np.zeros(b), 0.015)
             return st
@@ -141,9 +173,24 @@ def main(argv=None):
         args.batches, args.exact_batches, args.duration, args.repeats = [2], [1], 0.3, 1
 
     print(f"closed loop, {args.duration} s manoeuvres, backend {jax.default_backend()}")
+    jx = bench_jax(args.batches, args.duration, args.repeats)
+    npl = bench_numpy_loop(args.batches, args.duration, args.repeats)
+    ratios = [
+        {"batch": a["batch"], "jax_over_numpy_loop": a["car_steps_per_s"] / b["car_steps_per_s"]}
+        for a, b in zip(jx, npl, strict=True)
+    ]
+    print("  batch   JAX car-steps/s   NumPy loop car-steps/s   ratio")
+    for a, b, r in zip(jx, npl, ratios, strict=True):
+        print(
+            f"  {a['batch']:5d} {a['car_steps_per_s']:17.0f} {b['car_steps_per_s']:24.0f}"
+            f" {r['jax_over_numpy_loop']:7.1f}x"
+        )
     report = {
         "duration_s": args.duration,
-        "jax_differentiable": bench_jax(args.batches, args.duration, args.repeats),
+        "dtype": str(jax_dtype()),
+        "jax_differentiable": jx,
+        "numpy_closed_loop": npl,
+        "ratio_jax_over_numpy_closed_loop": ratios,
         "numpy_plant_open_loop": bench_numpy(args.batches, args.duration, args.repeats),
         "jax_exact_allocator_callback": bench_jax(
             args.exact_batches, args.duration, max(1, args.repeats - 2), Allocation.EXACT

@@ -21,24 +21,77 @@ from scipy.interpolate import PchipInterpolator
 GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 
 
+class NumpyTireModel:
+    """`tvsjax.tire` in NumPy (one `TireParams` for all tires) in `dtype`: the load fits, the
+    forces at given fits, and `fx_max`."""
+
+    def __init__(self, t, dtype=np.float64):
+        self.dtype = np.dtype(dtype)
+        g = lambda x: np.asarray(x, dtype=self.dtype)  # noqa: E731
+        self.kx_coef, self.mux_coef, self.muy_coef = g(t.kx_coef), g(t.mux_coef), g(t.muy_coef)
+        self.c_fz, self.r_coef = g(t.c_fz), g(t.r_coef)
+        self.lam_mux, self.lam_muy = g(t.lambda_mux), g(t.lambda_muy)
+        self.pchip = PchipInterpolator(np.asarray(t.c_fz), np.asarray(t.c_val), extrapolate=True)
+
+    def fits(self, fz, mu_road):
+        fzc = np.clip(fz, 1.0, self.c_fz[-1])
+        kx = np.polyval(self.kx_coef, fzc)
+        mux = self.lam_mux * np.polyval(self.mux_coef, fzc) * mu_road
+        muy = self.lam_muy * np.polyval(self.muy_coef, fzc) * mu_road
+        c = self.pchip(fzc).astype(self.dtype)
+        return dict(fz_pos=np.maximum(fz, 0), fz_n=np.maximum(fz, 1.0), kx=kx, mux=mux, muy=muy,
+                    c=c, eta0=c * mux / (kx * muy))  # fmt: skip
+
+    def resultant(self, k):
+        a, b, c, d = self.r_coef
+        return a * np.expm1(b * k) + c * np.expm1(d * k)
+
+    def forces(self, f, alpha, slip):
+        kx, mux, muy, c, eta0, fz_n = f["kx"], f["mux"], f["muy"], f["c"], f["eta0"], f["fz_n"]
+        tan_a = np.tan(alpha)
+        s_bar, a_bar = kx * slip / (mux * fz_n), c * tan_a / (muy * fz_n)
+        k = np.hypot(s_bar, a_bar)
+        s = np.where(k <= 2 * math.pi, np.sin(np.minimum(k, 2 * math.pi) / 4) ** 2, 1.0)
+        eta = eta0 + (1 - eta0) * s
+        q = eta / eta0
+        den = s_bar**2 + (q * a_bar) ** 2
+        frac = np.where(den > 0, a_bar**2 / np.where(den > 0, den, 1.0), 0.0)
+        lam = np.sqrt(np.maximum(1 - (1 - eta0) * (eta + eta0) * s * frac / eta0**2, 1e-12))
+        a, b, cc, d = self.r_coef
+        rho = a * b * _expm1_over_x(b * k) + cc * d * _expm1_over_x(d * k)
+        load = f["fz_pos"] / fz_n
+        return rho * lam * kx * slip * load, rho * lam * q * c * tan_a * load
+
+    def fx_max(self, f, alpha, k_limit, r_peak):
+        """`tvsjax.tire.fx_max` at the fits `f`, slip angle alpha, combined slip `k_limit`
+        whose resultant is `r_peak`."""
+        a_bar = f["c"] * np.tan(alpha) / (f["muy"] * f["fz_n"])
+        s_max = np.sqrt(np.maximum(k_limit**2 - a_bar**2, 0.0))
+        sk = np.sin(min(float(k_limit), 2 * math.pi) / 4) ** 2 if k_limit <= 2 * math.pi else 1.0
+        q = (f["eta0"] + (1 - f["eta0"]) * sk) / f["eta0"]
+        den = np.hypot(s_max, q * a_bar)
+        ratio = np.where(den > 0, s_max / np.where(den > 0, den, 1.0), 0.0)
+        return f["mux"] * f["fz_pos"] * r_peak * ratio
+
+
 class NumpyPlant:
     """Plant parameters as NumPy arrays (taken from a `tvsjax.dynamics.PlantParams`, shared by
-    all N scenarios) and a vectorised `step`."""
+    all N scenarios) and a vectorised `step`, in `dtype` (float64 by default; the benchmark
+    uses the JAX run's dtype)."""
 
-    def __init__(self, params):
-        g = lambda x: np.asarray(x, dtype=np.float64)
+    def __init__(self, params, dtype=np.float64):
+        self.dtype = np.dtype(dtype)
+        g = lambda x: np.asarray(x, dtype=self.dtype)  # noqa: E731
         self.p = {k: g(getattr(params, k)) for k in _PARAM_NAMES}
         geo = params.geometry
         self.px = np.array([g(geo.lf), g(geo.lf), -g(geo.lr), -g(geo.lr)])
         self.py = np.array([-g(geo.sf), g(geo.sf), -g(geo.sr), g(geo.sr)])
         self.lf, self.lr, self.sf, self.sr = g(geo.lf), g(geo.lr), g(geo.sf), g(geo.sr)
-        t = params.tire
-        self.kx_coef, self.mux_coef, self.muy_coef = g(t.kx_coef), g(t.mux_coef), g(t.muy_coef)
-        self.c_fz, self.r_coef = g(t.c_fz), g(t.r_coef)
-        self.lam_mux, self.lam_muy = g(t.lambda_mux), g(t.lambda_muy)
-        self.pchip = PchipInterpolator(self.c_fz, g(t.c_val), extrapolate=True)
+        self.tire_model = NumpyTireModel(params.tire, self.dtype)
         self.st_slope, self.st_coef = g(params.steering.slope), g(params.steering.coef)
         self.n_substeps = params.n_substeps
+        # forward-difference step of the Jacobian: 1e-7 in float64, sqrt(eps) otherwise
+        self.fd_eps = 1e-7 if self.dtype == np.float64 else float(np.sqrt(np.finfo(self.dtype).eps))
 
     # --- stages -------------------------------------------------------------------------------
 
@@ -72,27 +125,8 @@ class NumpyPlant:
         return np.maximum((-0.0987 * i * i + 45.799 * i - 129.65) / 100, 0)
 
     def tire(self, fz, alpha, slip):
-        p = self.p
-        fz_pos, fz_n = np.maximum(fz, 0), np.maximum(fz, 1.0)
-        fzc = np.clip(fz, 1.0, self.c_fz[-1])
-        kx = np.polyval(self.kx_coef, fzc)
-        mux = self.lam_mux * np.polyval(self.mux_coef, fzc) * p["mu_road"]
-        muy = self.lam_muy * np.polyval(self.muy_coef, fzc) * p["mu_road"]
-        c = self.pchip(fzc)
-        tan_a = np.tan(alpha)
-        s_bar, a_bar = kx * slip / (mux * fz_n), c * tan_a / (muy * fz_n)
-        eta0 = c * mux / (kx * muy)
-        k = np.hypot(s_bar, a_bar)
-        s = np.where(k <= 2 * math.pi, np.sin(np.minimum(k, 2 * math.pi) / 4) ** 2, 1.0)
-        eta = eta0 + (1 - eta0) * s
-        q = eta / eta0
-        den = s_bar**2 + (q * a_bar) ** 2
-        frac = np.where(den > 0, a_bar**2 / np.where(den > 0, den, 1.0), 0.0)
-        lam = np.sqrt(np.maximum(1 - (1 - eta0) * (eta + eta0) * s * frac / eta0**2, 1e-12))
-        a, b, cc, d = self.r_coef
-        rho = a * b * _expm1_over_x(b * k) + cc * d * _expm1_over_x(d * k)
-        load = fz_pos / fz_n
-        return rho * lam * kx * slip * load, rho * lam * q * c * tan_a * load
+        tm = self.tire_model
+        return tm.forces(tm.fits(fz, self.p["mu_road"]), alpha, slip)
 
     def wheel_forces(self, fz, steer, brake, vx, vy, r, om):
         """Per-wheel (fx, fy, fxb, fyb, t_brake, t_rr), each (N, 4); vx, vy, r are (N, 4)."""
@@ -124,9 +158,11 @@ class NumpyPlant:
     def step(self, st: dict, steer_wheel, torque, brake, dt):
         """Advance N scenarios by dt (inputs held): `st` dict of arrays as `initial` returns."""
         h = dt / self.n_substeps
-        steer = self.wheel_steer(np.asarray(steer_wheel, dtype=float))
+        dt = self.dtype
+        steer = self.wheel_steer(np.asarray(steer_wheel, dtype=dt))
+        torque, brake = np.asarray(torque, dt), np.asarray(brake, dt)
         for _ in range(self.n_substeps):
-            st = self._substep(st, steer, np.asarray(torque, float), np.asarray(brake, float), h)
+            st = self._substep(st, steer, torque, brake, h)
         return st
 
     def _substep(self, st, steer, torque, brake, h):
@@ -151,7 +187,7 @@ class NumpyPlant:
         w0 = forces(y0)
         dw = np.empty((4,) + w0.shape)  # (dir, quantity, N, 4)
         for j in range(4):
-            eps = 1e-7 * np.maximum(1.0, np.abs(y0[:, j] if j < 3 else y0[:, 3:]))
+            eps = self.fd_eps * np.maximum(1.0, np.abs(y0[:, j] if j < 3 else y0[:, 3:]))
             yj = y0.copy()
             if j < 3:
                 yj[:, j] += eps
@@ -171,7 +207,7 @@ class NumpyPlant:
         d_ay = dw[:, 3].sum(-1) / m
         d_yaw = (self.px * dw[:, 3] - self.py * dw[:, 2]).sum(-1) / izz
         d_om = -(dw[:, 4] + dw[:, 5] + reff * dw[:, 0]) / jw  # (dir, N, 4)
-        z = np.zeros(n)
+        z = np.zeros(n, dtype=self.dtype)
         j_bb = np.stack(
             [
                 np.stack([d_ax[0] - ddrag / m, d_ax[1] + r, d_ax[2] + vy], -1),
@@ -254,7 +290,7 @@ def _expm1_over_x(x):
 
 def _solve_arrow(j_bb, j_bw, j_wb, j_ww, c, rhs):
     """Batched (I − cJ)x = rhs with the diagonal wheel block eliminated (as in dynamics)."""
-    m_bb = np.eye(3) - c * j_bb
+    m_bb = np.eye(3, dtype=rhs.dtype) - c * j_bb
     m_bw, m_wb, d = -c * j_bw, -c * j_wb, 1 - c * j_ww
     rb, rw = rhs[:, :3], rhs[:, 3:]
     s = m_bb - np.einsum("nbw,nwk->nbk", m_bw / d[:, None, :], m_wb)
@@ -263,13 +299,13 @@ def _solve_arrow(j_bb, j_bw, j_wb, j_ww, c, rhs):
     return np.concatenate([xb, xw], -1)
 
 
-def initial(n, vx0=0.0, r_eff=0.2228169):
-    """N scenarios rolling straight at vx0 [m/s] (scalar or (N,))."""
-    vx0 = np.broadcast_to(np.asarray(vx0, dtype=float), (n,)).copy()
-    st = {k: np.zeros(n) for k in STATE_NAMES}
+def initial(n, vx0=0.0, r_eff=0.2228169, dtype=np.float64):
+    """N scenarios rolling straight at vx0 [m/s] (scalar or (N,)), arrays of `dtype`."""
+    vx0 = np.broadcast_to(np.asarray(vx0, dtype=dtype), (n,)).copy()
+    st = {k: np.zeros(n, dtype=dtype) for k in STATE_NAMES}
     st["vx"] = vx0
-    st["omega"] = np.repeat((vx0 / r_eff)[:, None], 4, 1)
-    st["motor_torque"] = np.zeros((n, 4))
+    st["omega"] = np.repeat((vx0 / np.asarray(r_eff, dtype))[:, None], 4, 1)
+    st["motor_torque"] = np.zeros((n, 4), dtype=dtype)
     return st
 
 

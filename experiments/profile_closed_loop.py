@@ -12,9 +12,10 @@ set), and
   is per run divided by the number of periods. The whole loop's own cost analysis (which
   counts the scan body once, and the substep scan inside it once) is printed next to the
   honest total to show the size of that undercount.
-- time is the median of `--repeats` calls (`block_until_ready`); the sum of the stages is
-  compared with the full `simulate_batch` time per car-step (the difference is the loop's
-  own overhead and what fusion across stages saves).
+- time: each stage runs 8 times inside a `lax.scan` (its inputs perturbed by the carry, so
+  nothing is hoisted), median of `--repeats` such calls; the sum of the stages is compared
+  with the full `simulate_batch` time per car-step (the difference is the loop's own
+  overhead: NaN guard, flags, trace writes, and what fusion across stages saves).
 - achieved GFLOP/s = FLOPs per car-step x car-steps/s of the full loop, against an assumed
   peak: cores x clock x 2 FMA ports x SIMD lanes x 2 (read from `lscpu`; `--peak-gflops`
   overrides).
@@ -106,12 +107,35 @@ def _time(fn, args, repeats):
     return statistics.median(ts)
 
 
-def _stage(name, f, args, batch, repeats, scale=1.0):
-    """Jit `f` (already vmapped), return its per-car-step cost and time (x `scale`)."""
+def _stage(name, f, args, batch, repeats, scale=1.0, carried=None, iters=8):
+    """Jit `f` (already vmapped), return its per-car-step cost and time (x `scale`).
+
+    FLOPs and bytes: XLA's cost analysis of ONE call. Time: `iters` calls inside a `lax.scan`,
+    as in the loop, with a scalar carry added to every float leaf of the `carried` arguments
+    (default: all) and fed back from the outputs (x 0), so no call can be hoisted out of the
+    scan or skipped; the per-iteration time excludes dispatch and transfer overheads.
+    """
     jf = jax.jit(f)
     compiled = jf.lower(*args).compile()
     c = _cost(compiled)
-    t = _time(compiled, args, repeats)
+    carried = range(len(args)) if carried is None else carried
+
+    def perturb(a, eps):
+        return jax.tree.map(
+            lambda x: x + eps.astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, a
+        )
+
+    def looped(*a):
+        def body(eps, _):
+            aa = [perturb(x, eps) if i in carried else x for i, x in enumerate(a)]
+            out = f(*aa)
+            first = [x for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.floating)][0]
+            return 0.0 * jnp.mean(first), None
+
+        return jax.lax.scan(body, jnp.zeros(()), None, length=iters)[0]
+
+    lc = jax.jit(looped).lower(*args).compile()
+    t = _time(lc, args, repeats) / iters
     return {
         "stage": name,
         "flops": c["flops"] / batch * scale,
@@ -122,20 +146,19 @@ def _stage(name, f, args, batch, repeats, scale=1.0):
     }
 
 
-def profile(batch: int, duration: float, repeats: int):
+def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool = True):
     bench = _load("bench_closed_loop")
     sc = bench.scenario_batch(batch, duration)
-    cfg = sim.SimConfig(duration=duration, record_allocation=True)
+    cfg = sim.SimConfig(duration=duration)
     period = float(sc.controller.period)
-    n_periods = max(1, int(round(duration / period)))
-    res = sim.simulate_batch(sc, cfg)
+    n_periods = sim.n_periods(cfg, period)
+    res = sim.simulate_batch(sc, cfg)  # the benchmark's compiled loop (shared jit cache)
     jax.block_until_ready(res)
 
     # representative inputs: the state at the end of the run
     ps = res.final_plant
     tr = res.trace
     last = lambda a: a[:, -1]  # noqa: E731
-    prob = jax.tree.map(last, res.problems)
     steer_wheel = last(tr.steer_wheel)
     pedal, brake_p = last(tr.pedal), last(tr.brake_pressure)
     torque = last(tr.torque)
@@ -158,6 +181,7 @@ def profile(batch: int, duration: float, repeats: int):
             (sc.driver, ds0, sc.manoeuvre, t_now, ps),
             batch,
             repeats,
+            carried=(1, 3, 4),
         )
     )
 
@@ -185,8 +209,15 @@ def profile(batch: int, duration: float, repeats: int):
             (sc.controller, ps, steer_wheel),
             batch,
             repeats,
+            carried=(1, 2),
         )
     )
+
+    def ctl_whole(cp, cs, ps, sw, d, bp):
+        return ctl.step(cp, cs, meas_of(ps, sw), d, bp)
+
+    ctl_args = (sc.controller, cs0, ps, steer_wheel, pedal, brake_p)
+    prob = jax.jit(jax.vmap(ctl_whole))(*ctl_args)[1].problem  # this step's allocation problem
     acfg = alloc.AllocatorConfig()
     rows.append(
         _stage(
@@ -198,15 +229,13 @@ def profile(batch: int, duration: float, repeats: int):
         )
     )
 
-    def ctl_whole(cp, cs, ps, sw, d, bp):
-        return ctl.step(cp, cs, meas_of(ps, sw), d, bp)
-
     whole = _stage(
         "controller (whole step)",
         jax.vmap(ctl_whole),
-        (sc.controller, cs0, ps, steer_wheel, pedal, brake_p),
+        ctl_args,
         batch,
         repeats,
+        carried=(1, 2, 3, 4, 5),
     )
 
     def sub(p, st, sw, tq, bp):
@@ -220,6 +249,7 @@ def profile(batch: int, duration: float, repeats: int):
         batch,
         repeats,
         scale=n_sub,
+        carried=(1, 2, 3, 4),
     )
 
     def plant_step(p, st, sw, tq, bp):
@@ -231,6 +261,7 @@ def profile(batch: int, duration: float, repeats: int):
         (pp, ps, steer_wheel, torque, brake_p),
         batch,
         repeats,
+        carried=(1, 2, 3, 4),
     )
 
     def kpi_stage(tr, man, cp):
@@ -245,6 +276,7 @@ def profile(batch: int, duration: float, repeats: int):
         batch,
         repeats,
         scale=1.0 / n_periods,
+        carried=(0,),
     )
 
     ctl_other = {
@@ -267,13 +299,13 @@ def profile(batch: int, duration: float, repeats: int):
     }
     rows += [plant, kpi_row]
 
-    # the full loop, as the benchmark runs it (no allocation problems recorded)
-    cfg_run = sim.SimConfig(duration=duration)
-    loop = jax.jit(lambda s: sim.simulate_batch(s, cfg_run))
-    compiled = loop.lower(sc).compile()
-    loop_cost = _cost(compiled)
-    t_loop = _time(compiled, (sc,), max(1, repeats // 2))
+    # the full loop, as the benchmark runs it
+    t_loop = _time(lambda s: sim.simulate_batch(s, cfg), (sc,), max(1, repeats // 2))
     us_loop = t_loop / (batch * n_periods) * 1e6
+    loop_cost = {"flops": None}
+    if loop_cost_analysis:  # a second compilation of the loop, for XLA's own (undercounted) FLOPs
+        loop = jax.jit(lambda s: sim.simulate_batch(s, cfg))
+        loop_cost = _cost(loop.lower(sc).compile())
 
     total = {k: sum(r[k] for r in rows) for k in ("flops", "transcendentals", "bytes", "time_us")}
     peak, why = cpu_peak_gflops()
@@ -290,8 +322,9 @@ def profile(batch: int, duration: float, repeats: int):
         "full_loop": {
             "time_us_per_car_step": us_loop,
             "car_steps_per_s": steps_per_s,
-            "cost_analysis_flops_per_car_step_as_reported": loop_cost["flops"]
-            / (batch * n_periods),
+            "cost_analysis_flops_per_car_step_as_reported": None
+            if loop_cost["flops"] is None
+            else loop_cost["flops"] / (batch * n_periods),
             "note": "XLA counts each loop body once: the reported whole-program FLOPs are per "
             "ONE period and ONE substep; divide by batch x periods gives this tiny number",
         },
@@ -325,7 +358,8 @@ def print_table(rep):
         f"full loop: {fl['time_us_per_car_step']:.3f} us/car-step = "
         f"{fl['car_steps_per_s']:.0f} car-steps/s; {rep['n_substeps']} substeps timed alone "
         f"{rep['plant_substep_alone']['time_us']:.3f} us; whole-loop cost analysis as reported "
-        f"{fl['cost_analysis_flops_per_car_step_as_reported'] / 1e3:.3f} kFLOP/car-step"
+        f"{(fl['cost_analysis_flops_per_car_step_as_reported'] or float('nan')) / 1e3:.3f} "
+        "kFLOP/car-step (XLA counts each loop body once)"
     )
     print(
         f"achieved {rep['achieved_gflops']:.2f} GFLOP/s of an assumed peak "
@@ -342,9 +376,9 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/profile_closed_loop")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes (the test suite runs this)")
     args = ap.parse_args(argv)
-    if args.smoke:
-        args.batch, args.duration, args.repeats = 4, 0.06, 1
-    rep = profile(args.batch, args.duration, args.repeats)
+    if args.smoke:  # the shapes of bench_closed_loop.py --smoke (one compiled loop for both)
+        args.batch, args.duration, args.repeats = 2, 0.3, 1
+    rep = profile(args.batch, args.duration, args.repeats, loop_cost_analysis=not args.smoke)
     print_table(rep)
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "profile_closed_loop.json"), rep)

@@ -27,7 +27,45 @@ def test_bench_closed_loop_smoke(tmp_path):
     rep = _load("bench_closed_loop").main(["--out", str(tmp_path), "--smoke"])
     for row in rep["jax_differentiable"] + rep["jax_exact_allocator_callback"]:
         assert row["car_steps_per_s"] > 0 and row["numerical_failures"] == 0
+    # the NumPy whole-loop baseline ran in the JAX run's dtype (float32 by default)
+    assert rep["dtype"] == "float32"
+    assert all(r["dtype"] == "float32" for r in rep["numpy_closed_loop"])
+    assert all(r["jax_over_numpy_loop"] > 0 for r in rep["ratio_jax_over_numpy_closed_loop"])
     assert (tmp_path / "bench_closed_loop.json").exists()
+
+
+def test_profile_closed_loop_smoke(tmp_path):
+    # shares bench_closed_loop --smoke's compiled loop (same batch, duration and config)
+    rep = _load("profile_closed_loop").main(["--out", str(tmp_path), "--smoke"])
+    stages = {r["stage"]: r for r in rep["stages"]}
+    assert len(stages) == 7
+    # honest counts: no stage program hides a loop whose body XLA would count once, except
+    # the plant step, whose substep scan is multiplied out (n_substeps x one substep)
+    for name, r in stages.items():
+        assert r["flops"] > 0 or name.startswith("controller: rest"), name
+        assert not r["has_loop"] or name.startswith("plant"), name
+    plant = next(r for n, r in stages.items() if n.startswith("plant"))
+    assert plant["flops"] >= rep["n_substeps"] * rep["plant_substep_alone"]["flops"] / 1.0001
+    assert rep["assumed_peak_gflops"] > 0 and rep["achieved_gflops"] > 0
+    assert (tmp_path / "profile_closed_loop.json").exists()
+
+
+def test_numpy_closed_loop_matches_jax(x64):
+    # the benchmark's NumPy baseline does the same work: float64 trajectories of 5 mixed
+    # manoeuvres (turn, step steer, path-following skidpad, acceleration, braking) over 0.3 s
+    # agree with tvsjax.simulate to round-off (measured ~1e-9 relative, 1e-7 over 2 s)
+    worst = _load("numpy_closed_loop").parity_check(duration=0.3, n=5)
+    assert max(worst.values()) < 1e-6, worst
+
+
+def test_bench_gpu_smoke(tmp_path):
+    rep = _load("bench_gpu").main(["--out", str(tmp_path), "--smoke"])
+    assert [r["batch"] for r in rep["closed_loop"]] == [2, 4]  # 4 = two chunks of 2
+    assert all(
+        r["car_steps_per_s"] > 0 and r["numerical_failures"] == 0 for r in rep["closed_loop"]
+    )
+    assert rep["tuning_step"]["grad_finite"] and rep["tuning_step"]["step_s"] > 0
+    assert rep["memory"]["peak_rss_MiB"] > 0
 
 
 def test_allocator_recorded_smoke(tmp_path):
