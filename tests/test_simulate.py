@@ -181,3 +181,42 @@ def test_delay_line_plan():
     whole = sim.DelayLine.plan(0.030, 0.015)  # exactly two periods: one plant call per period
     assert (whole.n_lag, whole.split) == (2, False)
     assert sim.n_periods(sim.SimConfig(duration=2.5), 0.015) == 167
+
+
+@pytest.mark.slow
+def test_frozen_jacobian_gradient_is_a_descent_quality_approximation(x64):
+    """`Ros2(frozen_jacobian=True)` (W held constant in reverse mode, dynamics.linearise): the
+    derivative of the W-method with W frozen, NOT of the map that is run. Against central
+    differences of the discrete map (the same setup as the 2000-plant-step test above) it was
+    measured 1.1-4.2 % off per component with a gradient direction cosine of 0.9998, at about
+    2x the forward time instead of ~50-90x for the exact reverse pass on this CPU. Checked:
+    every component within 5 % and the direction within cos > 0.999."""
+    from tvsjax import dynamics as D
+
+    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=5.0)
+    plant = D.PlantParams.per22(integrator=D.Ros2(frozen_jacobian=True))
+    sc = eqx.tree_at(lambda s: s.plant, sim.Scenario.default(m), plant)
+    cfg = sim.SimConfig(duration=5.0)
+
+    def loss(theta):
+        s = sc
+        for i, name in enumerate(NAMES):
+            s = params.set(s, name, theta[i])
+        return sim.simulate(s, cfg).kpis["yaw_rms"]
+
+    th = jnp.asarray([float(params.get(sc, n)) for n in NAMES])
+    scale = jnp.maximum(1.0, jnp.abs(th))
+    g = np.asarray(jax.jit(jax.grad(loss))(th) * scale)
+    f = jax.jit(loss)
+    h = 1e-5
+    fd = np.asarray(
+        [
+            (f(th + jnp.zeros(len(NAMES)).at[i].set(h * scale[i]))
+             - f(th - jnp.zeros(len(NAMES)).at[i].set(h * scale[i]))) / (2 * h)
+            for i in range(len(NAMES))
+        ]
+    )  # fmt: skip
+    for i, name in enumerate(NAMES):
+        assert g[i] == pytest.approx(fd[i], rel=0.05, abs=1e-9), name
+    cos = float(np.dot(g, fd) / (np.linalg.norm(g) * np.linalg.norm(fd)))
+    assert cos > 0.999, cos
