@@ -60,6 +60,14 @@ FZ_FLOOR = 1.0
 """Normal load [N] below which the load fits are held and forces fade linearly to zero."""
 
 TWO_PI = 2.0 * math.pi
+_FRAC_FLOOR = 1e-12
+"""Floor on S̄² + β² in the λ² correction of `tire_forces` (combined slip k ≲ 1e-6).
+
+Below it ā²/(S̄² + β²) is replaced by ā²/1e-12, continuous at the floor; the term it enters is
+multiplied by sin²(k/4) < 1e-13, so forces change by < 1e-13 relative. Without it the quotient
+rule's 1/den² underflows (den² below float32's smallest normal number, 1.2e-38, once k < 1e-19^½)
+and gives inf·0 = NaN in the force Jacobian of the plant's implicit integrator: the car at
+walking-to-zero speed (e.g. 1e-6 m/s, slips ~1e-13) went NUMERICAL."""
 
 _FIELDS = (
     "kx_coef",
@@ -317,8 +325,9 @@ def tire_forces(
     q = eta / n.eta0
     beta = q * n.a_bar
     den = jnp.square(n.s_bar) + jnp.square(beta)
-    pos = den > 0
-    frac = jnp.where(pos, jnp.square(n.a_bar) / jnp.where(pos, den, 1.0), 0.0)
+    # ā²/(S̄² + β²) ∈ [0, 1/q²]; the floor keeps its derivative (∝ 1/den²) finite in float32
+    # when the combined slip is tiny but not 0 (a car coming to rest), see _FRAC_FLOOR
+    frac = jnp.square(n.a_bar) / jnp.maximum(den, _FRAC_FLOOR)
     lam2 = 1.0 - (1.0 - n.eta0) * (eta + n.eta0) * s * frac / jnp.square(n.eta0)
     lam = jnp.sqrt(jnp.maximum(lam2, 1e-12))
     rho = _resultant_over_k(params, k)
