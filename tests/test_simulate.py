@@ -92,10 +92,13 @@ def test_failure_is_isolated_to_its_scenario(batch64):
         assert good.status[i] & sim.Status.NUMERICAL == 0
         np.testing.assert_array_equal(bad.trace.r[i], good.trace.r[i])
         np.testing.assert_array_equal(bad.trace.torque[i], good.trace.torque[i])
-    # the broken run is frozen at its last finite state; its KPIs stay finite
+    # the broken run is frozen at its last finite state; its KPIs are NaN-marked (the NaN mass
+    # is an invalid input, issue 12), the others' stay finite
     assert np.all(np.isfinite(bad.trace.vx[2]))
+    assert bad.status[2] & sim.Status.INVALID_INPUT
     for k, v in bad.kpis.items():
-        assert np.all(np.isfinite(v)), k
+        assert np.all(np.isfinite(v[[0, 1, 3]])), k
+        assert np.isnan(v[2]), k
 
 
 def test_braking_stops_and_reports_distance(batch64):

@@ -16,6 +16,8 @@ plant substeps, instead of storing every intermediate of every substep.
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
 gets `NUMERICAL`; spin-outs (|β| > `SPIN_BETA` or |r| > `SPIN_YAW`) are flagged, not stopped.
+A scenario with a non-finite or impossible parameter (`validity.invalid_code`, checked once
+per scenario under jit) gets `INVALID_INPUT` and NaN KPIs; the others are untouched.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from tvsjax import driver as _drv
 from tvsjax import dynamics as _dyn
 from tvsjax import kpis as _kpis
 from tvsjax import tire as _tire
+from tvsjax import validity as _validity
 from tvsjax._numerics import safe_norm
 from tvsjax.allocator import AllocationProblem, AllocatorConfig, AllocStatus
 from tvsjax.controller import Allocation, ControllerParams
@@ -54,6 +57,7 @@ class Status(enum.IntFlag):
     INFEASIBLE = 2  # some allocation steps failed even after relaxation
     SPUN_OUT = 4  # |β| or |r| beyond the spin thresholds at some time
     NUMERICAL = 8  # a non-finite state appeared; the run was frozen at the last finite one
+    INVALID_INPUT = 16  # a parameter is non-finite or impossible (`validity`); KPIs are NaN
 
 
 class Scenario(eqx.Module):
@@ -286,9 +290,12 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
     kp = _kpis.compute(
         trace, jnp.minimum(man.duration, n_steps * period), man.t_event, cp.geometry.wheelbase
     )
+    invalid = _validity.invalid_code(scenario) != 0
+    kp = {k: jnp.where(invalid, jnp.nan, v) for k, v in kp.items()}
+    status = final.flags | jnp.where(invalid, int(Status.INVALID_INPUT), 0)
     trace = decimate(trace, config.decimate)
     return SimResult(
-        trace=trace, kpis=kp, status=final.flags, final_plant=final.plant, problems=problems
+        trace=trace, kpis=kp, status=status, final_plant=final.plant, problems=problems
     )
 
 

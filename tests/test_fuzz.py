@@ -1,0 +1,174 @@
+"""Property-based fuzzing of the documented envelope (`tvsjax.envelope`), with hypothesis.
+
+Every example is a whole BATCH of cases (a fixed number), built as data and run through one
+jitted batched call, so all examples share one compiled program. Derandomised (fixed seed),
+small budgets; the large campaign is `experiments/fuzz_envelope.py` (1e5 cases).
+
+- closed loop, forward (default): finite states, finite KPIs, consistent status flags
+  (`envelope.audit`); the batch shape and `SimConfig` are those of `tests/test_standstill.py`,
+  so in one pytest run the compiled program is shared.
+- plant, reverse-mode gradients (default): 20 plant steps from random states inside the
+  envelope (incl. rest and walking-to-zero speeds) with random held inputs (steer ±120°,
+  torque ±25 N·m, brake 0–8 MPa, μ 0.2–1.5, split μ, mass ±20 %): finite states and finite
+  gradients of the end state w.r.t. mass, μ, the tire's λ_μx and the torque command.
+- closed loop, reverse-mode gradients (slow: compiling the closed loop's gradient costs
+  ~100 s of CPU): `envelope.evaluate` over the same kind of batches.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tvsjax import dynamics as dyn
+from tvsjax import envelope as env
+from tvsjax import simulate as sim
+
+N_CASES = 8  # = the standstill test's batch
+DURATION = 3.0  # = the standstill test's SimConfig
+FUZZ = settings(
+    derandomize=True,
+    max_examples=4,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+
+
+def _rng(key):
+    lo, hi = env.ENVELOPE[key]
+    return st.floats(lo, hi, allow_nan=False)
+
+
+case = st.fixed_dictionaries(
+    {
+        "kind": st.integers(0, len(env.KINDS) - 1),
+        "v0": st.one_of(st.just(0.0), _rng("v0")),
+        "steer_deg": st.one_of(st.sampled_from([-120.0, 0.0, 120.0]), _rng("steer_deg")),
+        "mu": _rng("mu"),
+        "mass_scale": _rng("mass_scale"),
+        "pedal": st.one_of(st.sampled_from([-1.0, 1.0]), _rng("pedal")),
+        "mu_left": st.one_of(st.just(1.0), _rng("mu_left")),
+        "t_event": _rng("t_event"),
+        "seed": st.integers(0, 2**31 - 1),
+    }
+)
+batches = st.lists(case, min_size=N_CASES, max_size=N_CASES)
+
+
+def _report(cases, flags):
+    bad = [i for i in range(len(cases)) if not all(v[i] for v in flags.values())]
+    return [(cases[i], {k: bool(v[i]) for k, v in flags.items()}) for i in bad]
+
+
+@FUZZ
+@given(batches)
+def test_closed_loop_envelope_forward(cases):
+    res = sim.simulate_batch(env.build(cases, DURATION), sim.SimConfig(duration=DURATION))
+    res = jax.tree.map(np.asarray, res)
+    flags = env.audit(res, {})
+    flags.pop("finite_grads")  # no gradients in this test
+    assert not _report(cases, flags), _report(cases, flags)
+
+
+# --- plant gradients ------------------------------------------------------------------------
+
+plant_case = st.fixed_dictionaries(
+    {
+        "v0": st.one_of(st.sampled_from([0.0, 1e-6, 1e-3, 0.3]), _rng("v0")),
+        "vy0": st.floats(-1.0, 1.0),
+        "r0": st.floats(-1.0, 1.0),
+        "steer_deg": st.one_of(st.sampled_from([-120.0, 120.0]), _rng("steer_deg")),
+        "torque": st.one_of(st.sampled_from([-25.0, 0.0, 25.0]), st.floats(-25.0, 25.0)),
+        "brake": st.one_of(st.just(0.0), st.floats(0.0, 8.0)),
+        "mu": _rng("mu"),
+        "mu_left": st.one_of(st.just(1.0), _rng("mu_left")),
+        "mass_scale": _rng("mass_scale"),
+    }
+)
+plant_batches = st.lists(plant_case, min_size=16, max_size=16)
+PLANT_KEYS = ("v0", "vy0", "r0", "steer_deg", "torque", "brake", "mu", "mu_left", "mass_scale")
+
+
+@functools.cache
+def _plant_grad_fn():
+    base = dyn.PlantParams.per22()
+
+    def end_state(theta, x):
+        v0, vy0, r0, steer_deg, brake, mu_left = x
+        # a state near rest starts with a sideways velocity scaled down with the speed
+        scale = jnp.minimum(v0, 1.0)
+        mu4 = theta["mu"] * jnp.stack([mu_left, 1.0, mu_left, 1.0])
+        p = _with(base, mass=theta["mass"], mu_road=mu4, lambda_mux=theta["lambda_mux"])
+        s0 = dyn.PlantState.initial(v0, params=p, vy0=vy0 * scale, r0=r0 * scale)
+        inp = dyn.PlantInput(steer=jnp.deg2rad(steer_deg), torque=theta["torque"], brake=brake)
+
+        def body(s, _):
+            return dyn.step(p, s, inp, 0.015)[0], None
+
+        s1, _ = jax.lax.scan(body, s0, None, length=20)
+        loss = s1.vx + s1.vy + s1.r + 0.01 * jnp.sum(s1.omega) + 1e-3 * s1.e_batt
+        return loss, s1
+
+    g = jax.grad(end_state, has_aux=True)
+    return jax.jit(jax.vmap(g))
+
+
+def _with(p, mass, mu_road, lambda_mux):
+    return eqx.tree_at(
+        lambda q: (q.mass, q.mu_road, q.tire.lambda_mux), p, (mass, mu_road, lambda_mux)
+    )
+
+
+@FUZZ
+@given(plant_batches)
+def test_plant_gradients_finite_in_envelope(cases):
+    col = {k: np.asarray([c[k] for c in cases], dtype=np.float32) for k in PLANT_KEYS}
+    theta = {
+        "mass": jnp.asarray(col["mass_scale"] * env.MASS_PER22),
+        "mu": jnp.asarray(col["mu"]),
+        "lambda_mux": jnp.ones(len(cases)),
+        "torque": jnp.asarray(np.repeat(col["torque"][:, None], 4, axis=1)),
+    }
+    x = tuple(jnp.asarray(col[k]) for k in ("v0", "vy0", "r0", "steer_deg", "brake", "mu_left"))
+    grads, s1 = _plant_grad_fn()(theta, x)
+    named = {**grads, **{f"state.{i}": v for i, v in enumerate(jax.tree.leaves(s1))}}
+    for name, leaf in named.items():
+        a = np.asarray(leaf).reshape(len(cases), -1)
+        bad = ~np.isfinite(a).all(axis=1)
+        assert not bad.any(), (name, [cases[i] for i in np.nonzero(bad)[0]])
+
+
+# --- closed-loop gradients (slow) -----------------------------------------------------------
+
+
+@functools.cache
+def _evaluator():
+    return env.make_evaluator(sim.SimConfig(duration=1.5))
+
+
+@pytest.mark.slow
+@settings(FUZZ, max_examples=3)
+@given(batches)
+def test_closed_loop_envelope_gradients(cases):
+    res, grads = _evaluator()(env.build(cases, 1.5))
+    flags = env.audit(jax.tree.map(np.asarray, res), grads)
+    assert not _report(cases, flags), _report(cases, flags)
+
+
+def test_envelope_cases_reproduce_from_their_row():
+    """A case row alone rebuilds its scenario (what the fuzz reports print)."""
+    rows = env.sample(np.random.default_rng(5), 3)
+    a = env.build(rows, 2.0)
+    b = env.build([rows[1]], 2.0)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x)[1], np.asarray(y)[0])
+    assert math.isclose(float(a.plant.mass[1]), rows[1]["mass_scale"] * 296.0, rel_tol=1e-6)
