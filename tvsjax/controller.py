@@ -226,6 +226,11 @@ def yaw_reference(cp: ControllerParams, theta_avg: ArrayLike, speed: ArrayLike):
     $r_{des} = \\theta_{avg}V/(l_f + l_r + K_uV^2)$ (Smith et al. eq. 25; TVS_SPEC 6), and
     $r_{ref} = \\mathrm{clip}(r_{des}, -r_{max}(V), r_{max}(V))$, which equals
     sign(r_des)·min(|r_des|, r_max).
+
+    **Derivatives at the clip are one-sided:** r_ref is continuous and piecewise smooth; AD
+    returns ∂r_des/∂· below the limit and ∂r_max/∂· (the spline's knots) beyond it, each the
+    one-sided derivative from its side; at an exact tie |r_des| = r_max JAX's clip returns the
+    mean of the two sides (tests/test_gradients_limit.py).
     """
     r_des = theta_avg * speed / (cp.geometry.wheelbase + cp.ku * jnp.square(speed))
     r_max = yaw_rate_limit(cp, speed)
@@ -286,6 +291,13 @@ def torque_bounds(
     lb := 0.001 where ω_m < ω_regen_min and lb < 0. **Decision:** T_SL is floored at 0
     (module docstring). T_ML± = ±T_max(1 − e^(−f/τ)) + T_prev·e^(−f/τ); τ = 0 gives e^(−f/τ) = 0,
     i.e. no response limit, with finite gradients.
+
+    **Derivatives are one-sided where the binding limit changes** (slip limit vs power, RPM,
+    T_max, response limit; the floor of T_SL at 0; the regen rule's step to 0.001): the bounds
+    are continuous (except that step) and piecewise smooth, and AD returns the derivative of
+    the limit that binds, i.e. the one-sided derivative from that side; at an exact tie of k
+    limits JAX splits it between them (0.5 each for two; T_SL tied with T_max and T_ML+ gets
+    0.25 from the nested minima). tests/test_gradients_limit.py checks T_SL against T_PL.
     """
     t_sl = jnp.maximum(fx_max - jnp.abs(brake_torque) / cp.r_eff, 0.0) / cp.c_t2f
     w = jnp.abs(omega_m)
@@ -342,6 +354,13 @@ def step(
         allocator_config: settings of the differentiable allocator.
 
     Returns the next state and the step's outputs (motor torque command first).
+
+    **Derivatives at the anti-windup clamp:** u = clip(u_raw, a⁻, a⁺) is one-sided at the
+    clamp (∂u/∂P = e inside, 0 when clamped; the tie gives the mean). The integrator gate
+    w = [a⁻ < u_raw < a⁺] is a step function: where it switches, the next periods' integral,
+    and so the closed-loop cost, JUMP; AD differentiates the smooth pieces and does not see the
+    jump, so a finite difference whose ±h straddles a switch measures jump/2h instead
+    (experiments/gradient_limit_study.py).
     """
     if allocator_config is None:
         allocator_config = _alloc.AllocatorConfig()

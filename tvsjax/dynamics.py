@@ -546,7 +546,12 @@ def motor_torque_limits(params: PlantParams, omega_m: ArrayLike) -> tuple[Array,
     """Lower and upper motor torque limit [N·m] at motor speed `omega_m` [rad/s] (TVS_SPEC 7):
     ±min(t_max, p_max·η_m/|ω_m|), and the upper one also min(·, T_RPM) (`motor_rpm_torque_limit`).
     The power limit is evaluated with |ω_m| floored at 1 rad/s (where it is ≥ 12.75 kN·m and
-    inactive), which keeps the division safe."""
+    inactive), which keeps the division safe.
+
+    The plant clips the command to these limits (`_substep`), so the derivative of the motion
+    w.r.t. the command is one-sided at a limit: 0 beyond it (and then w.r.t. the limit, e.g.
+    `t_max`, the full effect), the command's own effect inside it; at an exact tie JAX returns
+    the mean (tests/test_gradients_limit.py)."""
     w = jnp.maximum(jnp.abs(omega_m), 1.0)
     t_pow = jnp.minimum(params.t_max, params.p_max * params.eta_m / w)
     return -t_pow, jnp.minimum(t_pow, motor_rpm_torque_limit(omega_m))
