@@ -13,8 +13,9 @@ case, else the largest |gradient| and largest KPIs) with their case rows, so tha
     python3 experiments/fuzz_envelope.py --n 100000 --chunk 256 --out runs/fuzz
     python3 experiments/fuzz_envelope.py --smoke --out /tmp/fuzz      # 16 cases, 0.6 s runs
 
-Progress (chunk, cumulative counts) is printed; `--resume` is not needed: a chunk is cheap to
-redo and the summary is only written at the end (atomically).
+Progress (chunk, cumulative counts) is printed and summary.json is rewritten (atomically)
+after every chunk, so a campaign stopped by `--max-seconds` or killed reports the cases it
+actually ran (`n_cases`, against `n_planned`).
 """
 
 from __future__ import annotations
@@ -55,7 +56,11 @@ def _flag_names(code: int) -> list[str]:
     return names or ["OK"]
 
 
-def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=print) -> dict:
+def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=print,
+        max_seconds: float | None = None, on_chunk=None) -> dict:
+    """Run the campaign; stops early (at a chunk boundary) after `max_seconds`. `on_chunk`
+    gets the summary so far after every chunk (the script writes it, so a killed or
+    time-limited campaign still leaves its counts)."""
     rng = np.random.default_rng(seed)
     cases = env.sample(rng, n)
     evaluate = env.make_evaluator(sim.SimConfig(duration=duration))
@@ -107,9 +112,23 @@ def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=pri
             top_kpi[k] = sorted(top_kpi[k], key=_worst_first)[:worst]
         done = min(start + chunk, n)
         log(f"{done}/{n} cases, {time.time() - t0:.0f} s; failures {fails}")
+        summary = _summary(locals(), t0)
+        if on_chunk is not None:
+            on_chunk(summary)
+        if max_seconds is not None and time.time() - t0 > max_seconds and done < n:
+            log(f"stopping after {done} cases: --max-seconds {max_seconds:g} reached")
+            break
+    return summary
+
+
+def _summary(v: dict, t0: float) -> dict:
+    fails, n, chunk, duration, seed = v["fails"], v["n"], v["chunk"], v["duration"], v["seed"]
+    status_counts, kind_n, kind_fail = v["status_counts"], v["kind_n"], v["kind_fail"]
+    failing, top_grad, top_kpi, t_first = v["failing"], v["top_grad"], v["top_kpi"], v["t_first"]
     wall = time.time() - t0
     return {
-        "n_cases": n,
+        "n_cases": v["done"],
+        "n_planned": n,
         "chunk": chunk,
         "duration_s": duration,
         "seed": seed,
@@ -149,18 +168,25 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, required=True, help="directory for summary.json")
     ap.add_argument("--smoke", action="store_true", help="16 cases, chunk 8, 0.6 s")
+    ap.add_argument("--max-seconds", type=float, help="stop after this wall time (at a chunk "
+                    "boundary); summary.json then reports the cases actually run")
     a = ap.parse_args(argv)
     if a.smoke:
         a.n, a.chunk, a.duration = 16, 8, 0.6
     if a.n < 1 or a.chunk < 1 or a.duration <= 0:
         print("error: --n, --chunk and --duration must be positive", file=sys.stderr)
         return 2
-    summary = run(a.n, a.chunk, a.duration, a.seed)
-    summary["smoke"] = bool(a.smoke)
-    args = sys.argv[1:] if argv is None else argv
-    summary["command"] = " ".join(["python3", "experiments/fuzz_envelope.py", *args])
     a.out.mkdir(parents=True, exist_ok=True)
-    write_json(a.out / "summary.json", summary)
+    args = sys.argv[1:] if argv is None else argv
+    extra = {
+        "smoke": bool(a.smoke),
+        "command": " ".join(["python3", "experiments/fuzz_envelope.py", *args]),
+    }
+
+    def save(summary):
+        write_json(a.out / "summary.json", {**summary, **extra})
+
+    summary = run(a.n, a.chunk, a.duration, a.seed, max_seconds=a.max_seconds, on_chunk=save)
     nf = summary["non_finite"]
     print(
         f"wrote {a.out / 'summary.json'}: {summary['n_cases']} cases, non-finite states "
