@@ -101,6 +101,7 @@ def test_anti_windup_clamp_is_one_sided(x64):
     )
     st0 = ctl.ControllerState.initial()
 
+    @jax.jit
     def out(p):
         c = ctl.ControllerParams.per22(p_gain=p)
         return ctl.step(c, st0, meas, 0.0, 0.0)[1]
@@ -113,7 +114,7 @@ def test_anti_windup_clamp_is_one_sided(x64):
     assert a_hi > c0 > 0
     p_tie = (a_hi - c0) / e
     assert float(out(0.5 * p_tie).wound_up) == 0.0 and float(out(2.0 * p_tie).wound_up) == 1.0
-    gu = jax.grad(lambda p: out(p).u)
+    gu = jax.jit(jax.grad(lambda p: out(p).u))
     assert float(gu(0.5 * p_tie)) == pytest.approx(e, rel=1e-9)
     assert float(gu(2.0 * p_tie)) == 0.0
     fwd, bwd = _one_sided(lambda p: float(out(p).u), p_tie, h=1e-6)
@@ -124,11 +125,12 @@ def test_plant_motor_clip_is_one_sided(x64):
     """The plant clips the command to ±min(T_max, P·η/|ω_m|) (and T_RPM above): the speed
     after one step has derivative 0 w.r.t. a command beyond the limit and w.r.t. the limit
     itself inside it."""
-    pp = dyn.PlantParams.per22()
-    st = dyn.PlantState.initial(10.0, params=pp)
+    # one linearly implicit Euler substep: the same clip, a much smaller program to compile
+    kw = dict(n_substeps=1, integrator="euler")
+    st = dyn.PlantState.initial(10.0, params=dyn.PlantParams.per22(**kw))
 
     def vx(cmd, t_max):
-        p = dyn.PlantParams.per22(t_max=t_max)
+        p = dyn.PlantParams.per22(t_max=t_max, **kw)
         return dyn.step(p, st, dyn.PlantInput(torque=cmd), 0.015)[0].vx
 
     g = jax.jit(jax.grad(vx, argnums=(0, 1)))
