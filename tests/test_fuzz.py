@@ -7,10 +7,11 @@ small budgets; the large campaign is `experiments/fuzz_envelope.py` (1e5 cases).
 - closed loop, forward (default): finite states, finite KPIs, consistent status flags
   (`envelope.audit`); the batch shape and `SimConfig` are those of `tests/test_standstill.py`,
   so in one pytest run the compiled program is shared.
-- plant, reverse-mode gradients (default): 20 plant steps from random states inside the
-  envelope (incl. rest and walking-to-zero speeds) with random held inputs (steer ±120°,
-  torque ±25 N·m, brake 0–8 MPa, μ 0.2–1.5, split μ, mass ±20 %): finite states and finite
-  gradients of the end state w.r.t. mass, μ, the tire's λ_μx and the torque command.
+- plant derivatives: 20 plant steps from random states inside the envelope (incl. rest and
+  walking-to-zero speeds) with random held inputs (steer ±120°, torque ±25 N·m, brake 0–8 MPa,
+  μ 0.2–1.5, split μ, mass ±20 %): finite states and finite derivatives of the end state
+  w.r.t. mass, μ, the tire's λ_μx and the torque command; forward mode by default (cheap to
+  compile), reverse mode (per-leaf gradients) under slow.
 - closed loop, reverse-mode gradients (slow: compiling the closed loop's gradient costs
   ~100 s of CPU): `envelope.evaluate` over the same kind of batches.
 """
@@ -98,39 +99,47 @@ plant_batches = st.lists(plant_case, min_size=16, max_size=16)
 PLANT_KEYS = ("v0", "vy0", "r0", "steer_deg", "torque", "brake", "mu", "mu_left", "mass_scale")
 
 
-@functools.cache
-def _plant_grad_fn():
-    base = dyn.PlantParams.per22()
-
-    def end_state(theta, x):
-        v0, vy0, r0, steer_deg, brake, mu_left = x
-        # a state near rest starts with a sideways velocity scaled down with the speed
-        scale = jnp.minimum(v0, 1.0)
-        mu4 = theta["mu"] * jnp.stack([mu_left, 1.0, mu_left, 1.0])
-        p = _with(base, mass=theta["mass"], mu_road=mu4, lambda_mux=theta["lambda_mux"])
-        s0 = dyn.PlantState.initial(v0, params=p, vy0=vy0 * scale, r0=r0 * scale)
-        inp = dyn.PlantInput(steer=jnp.deg2rad(steer_deg), torque=theta["torque"], brake=brake)
-
-        def body(s, _):
-            return dyn.step(p, s, inp, 0.015)[0], None
-
-        s1, _ = jax.lax.scan(body, s0, None, length=20)
-        loss = s1.vx + s1.vy + s1.r + 0.01 * jnp.sum(s1.omega) + 1e-3 * s1.e_batt
-        return loss, s1
-
-    g = jax.grad(end_state, has_aux=True)
-    return jax.jit(jax.vmap(g))
-
-
-def _with(p, mass, mu_road, lambda_mux):
-    return eqx.tree_at(
-        lambda q: (q.mass, q.mu_road, q.tire.lambda_mux), p, (mass, mu_road, lambda_mux)
+def _end_state(theta, x):
+    """Plant state after 20 steps (15 ms) from a case's start state with held inputs, and a
+    scalar of it; `theta` holds the differentiated leaves."""
+    v0, vy0, r0, steer_deg, brake, mu_left = x
+    scale = jnp.minimum(v0, 1.0)  # near rest the sideways motion shrinks with the speed
+    mu4 = theta["mu"] * jnp.stack([mu_left, 1.0, mu_left, 1.0])
+    p = eqx.tree_at(
+        lambda q: (q.mass, q.mu_road, q.tire.lambda_mux),
+        dyn.PlantParams.per22(),
+        (theta["mass"], mu4, theta["lambda_mux"]),
     )
+    s0 = dyn.PlantState.initial(v0, params=p, vy0=vy0 * scale, r0=r0 * scale)
+    inp = dyn.PlantInput(steer=jnp.deg2rad(steer_deg), torque=theta["torque"], brake=brake)
+
+    def body(s, _):
+        return dyn.step(p, s, inp, 0.015)[0], None
+
+    s1, _ = jax.lax.scan(body, s0, None, length=20)
+    loss = s1.vx + s1.vy + s1.r + 0.01 * jnp.sum(s1.omega) + 1e-3 * s1.e_batt
+    return loss, s1
 
 
-@FUZZ
-@given(plant_batches)
-def test_plant_gradients_finite_in_envelope(cases):
+@functools.cache
+def _plant_fn(mode):
+    """Batched derivatives of `_end_state`: "reverse" gives the gradient per leaf; "forward"
+    one directional derivative along all leaves at once (all-ones tangent: finite iff every
+    partial is finite, barring exact inf − inf cancellation), far cheaper to compile (the
+    reverse pass of the plant step takes XLA ~1–2 min on CPU, tests/test_dynamics.py)."""
+    if mode == "reverse":
+        g = jax.grad(_end_state, has_aux=True)
+        return jax.jit(jax.vmap(lambda th, x: g(th, x)))
+
+    def fwd(th, x):
+        tang = jax.tree.map(jnp.ones_like, th)
+        (loss, s1), (dloss, ds1) = jax.jvp(lambda t: _end_state(t, x), (th,), (tang,))
+        return {"directional": dloss, "state_tangent": ds1}, s1
+
+    return jax.jit(jax.vmap(fwd))
+
+
+def _plant_check(cases, mode):
     col = {k: np.asarray([c[k] for c in cases], dtype=np.float32) for k in PLANT_KEYS}
     theta = {
         "mass": jnp.asarray(col["mass_scale"] * env.MASS_PER22),
@@ -139,12 +148,27 @@ def test_plant_gradients_finite_in_envelope(cases):
         "torque": jnp.asarray(np.repeat(col["torque"][:, None], 4, axis=1)),
     }
     x = tuple(jnp.asarray(col[k]) for k in ("v0", "vy0", "r0", "steer_deg", "brake", "mu_left"))
-    grads, s1 = _plant_grad_fn()(theta, x)
-    named = {**grads, **{f"state.{i}": v for i, v in enumerate(jax.tree.leaves(s1))}}
-    for name, leaf in named.items():
-        a = np.asarray(leaf).reshape(len(cases), -1)
-        bad = ~np.isfinite(a).all(axis=1)
-        assert not bad.any(), (name, [cases[i] for i in np.nonzero(bad)[0]])
+    derivs, s1 = _plant_fn(mode)(theta, x)
+    named = {"state": s1, "derivatives": derivs}
+    for name, tree in named.items():
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            a = np.asarray(leaf).reshape(len(cases), -1)
+            bad = ~np.isfinite(a).all(axis=1)
+            assert not bad.any(), (name, jax.tree_util.keystr(path),
+                                   [cases[i] for i in np.nonzero(bad)[0]])
+
+
+@FUZZ
+@given(plant_batches)
+def test_plant_derivatives_finite_in_envelope(cases):
+    _plant_check(cases, "forward")
+
+
+@pytest.mark.slow
+@FUZZ
+@given(plant_batches)
+def test_plant_gradients_finite_in_envelope(cases):
+    _plant_check(cases, "reverse")
 
 
 # --- closed-loop gradients (slow) -----------------------------------------------------------
