@@ -35,7 +35,7 @@ LAYERS: dict[int, tuple[str, ...]] = {
     ),
     2: ("tiredata",),
     3: ("config", "schema"),
-    4: ("batch", "tune", "tuning", "sweep", "criteria", "export", "studies"),
+    4: ("batch", "tune", "tuning", "sweep", "criteria", "export", "studies", "envelope"),
     5: ("app", "plots", "report"),
     6: ("cli", "__main__"),
 }  # fmt: skip
