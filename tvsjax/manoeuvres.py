@@ -397,6 +397,110 @@ def split_mu_braking(
     )
 
 
+# --- seed 001 test programme: sine step, split-μ without steer-back, fishhook, constant radius
+
+
+def sine_step(
+    speed: float,
+    steer_deg: float = 90.0,
+    rate_deg_s: float = 180.0,
+    t_start: float = 1.0,
+    duration: float = 6.0,
+) -> Manoeuvre:
+    """Sine step (seed 001 4.1.2, Fig 14): the steering wheel rises along a half cosine,
+    δ(t) = A(1 − cos(π(t − t0)/T))/2 with T = A/`rate_deg_s` (mean steer rate; the seed's
+    tests used 180°/s), then holds A = `steer_deg`. [ASSUMED shape: the seed names the test
+    and shows its response; a smooth (sine-shaped) step is what the name describes.]"""
+    if rate_deg_s <= 0:
+        raise UserError(f"sine_step: rate_deg_s must be > 0 deg/s, got {rate_deg_s}")
+    rise = abs(steer_deg) / rate_deg_s
+    u = np.linspace(0.0, 1.0, 40)
+    ts = t_start + rise * u
+    vs = _deg(steer_deg) * 0.5 * (1.0 - np.cos(np.pi * u))
+    return make(
+        duration=duration,
+        v0=speed,
+        steer=(np.concatenate([[0.0], ts]), np.concatenate([[0.0], vs])),
+        t_event=t_start,
+    )
+
+
+def split_mu_braking_no_steerback(
+    speed: float = 20.0,
+    mu_low: float = 0.45,
+    t_brake: float = 1.0,
+    duration: float = 5.0,
+) -> Manoeuvre:
+    """Split-μ full braking without steer-back (seed 001 4.1.1, 5.4.2): left wheels on
+    `mu_low` times the road friction, the driver "freezes" the steering wheel at straight
+    ahead (the profile, 0), so the car yaws towards the high-μ side."""
+    return make(
+        duration=duration,
+        v0=speed,
+        pedal=((0.0, t_brake), (0.0, -1.0), (0.0, 1.0)),
+        mu_road=(mu_low, 1.0, mu_low, 1.0),
+        t_event=t_brake,
+    )
+
+
+def fishhook(
+    speed: float,
+    steer_deg: float = 90.0,
+    rate_deg_s: float = 720.0,
+    dwell: float = 0.25,
+    hold: float = 3.0,
+    t_start: float = 1.0,
+    duration: float = 6.0,
+) -> Manoeuvre:
+    """Fishhook (NHTSA rollover test, named in seed 001's future work): steer to
+    `steer_deg` at `rate_deg_s`, hold `dwell` s, counter-steer to −`steer_deg` at the same
+    rate, hold `hold` s, return to zero at the same rate."""
+    if rate_deg_s <= 0:
+        raise UserError(f"fishhook: rate_deg_s must be > 0 deg/s, got {rate_deg_s}")
+    a = _deg(steer_deg)
+    t1 = abs(steer_deg) / rate_deg_s
+    ts = np.cumsum([0.0, t_start, t1, dwell, 2 * t1, hold, t1])
+    vs = np.array([0.0, 0.0, a, a, -a, -a, 0.0])
+    return make(duration=duration, v0=speed, steer=(ts, vs), t_event=t_start)
+
+
+def constant_radius(
+    radius: float = 30.0,
+    v_start: float = 5.0,
+    v_end: float = 15.0,
+    duration: float = 40.0,
+    right: bool = True,
+) -> Manoeuvre:
+    """Constant-radius test with a speed sweep (seed 001 4.1.4): the path-following driver
+    holds a circle of `radius` [m] (>= 30 m as the seed's error assessment advises) while the
+    target speed rises linearly from `v_start` to `v_end` [m/s] between t = 2 s and
+    `duration`; 5 m of straight entry."""
+    if radius < 30.0:
+        raise UserError(
+            f"constant_radius: radius must be >= 30 m (seed 001 error assessment), got {radius};"
+            " use 'skidpad' for the FS skidpad circle"
+        )
+    if not (0 < v_start and 0 < v_end):
+        raise UserError(f"constant_radius: speeds must be > 0 m/s, got {v_start}, {v_end}")
+    dist = 0.5 * (v_start + v_end) * duration + 2 * radius
+    laps = dist / (2 * np.pi * radius) + 0.25
+    n_entry = 8
+    xe = np.linspace(-5.0, 0.0, n_entry, endpoint=False)
+    phi = np.linspace(0.0, 2 * np.pi * laps, N_PATH - n_entry)
+    sgn = 1.0 if right else -1.0
+    x = np.concatenate([xe, radius * np.sin(phi)])
+    y = np.concatenate([np.zeros(n_entry), sgn * radius * (1.0 - np.cos(phi))])
+    return make(
+        duration=duration,
+        v0=v_start,
+        speed=((0.0, 2.0, duration), (v_start, v_start, v_end)),
+        path=(x, y),
+        lookahead_time=0.4,
+        lookahead_min=4.0,
+        t_event=2.0,
+    )
+
+
 BUILDERS = {
     "constant_velocity_turn": constant_velocity_turn,
     "step_steer": step_steer,
@@ -410,6 +514,10 @@ BUILDERS = {
     "acceleration": acceleration,
     "braking": braking,
     "split_mu_braking": split_mu_braking,
+    "sine_step": sine_step,
+    "split_mu_braking_no_steerback": split_mu_braking_no_steerback,
+    "fishhook": fishhook,
+    "constant_radius": constant_radius,
 }
 """Manoeuvre kind -> builder, used by the TOML configuration."""
 
