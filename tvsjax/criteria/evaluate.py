@@ -197,6 +197,9 @@ def _one(log: Log, name: str, car: Car, t_event):
     raise AssertionError(name)
 
 
+_criteria_jit = eqx.filter_jit(criteria_of)
+
+
 def evaluate(log: Log, kind: str, car: Car | None = None,
              t_event: float | None = None) -> dict[str, dict[str, float]]:  # fmt: skip
     """Eager: validate `log` for each criterion of `kind` (channels, length), compute, return
@@ -229,5 +232,6 @@ def evaluate(log: Log, kind: str, car: Car | None = None,
                     f"|a_y| <= {M.LINEAR_AY:.2f} m/s^2 (need >= 10); the log is too short or "
                     "starts beyond the linear range"
                 )
-    res = criteria_of(log, kind, car, t_event)
+    te = None if t_event is None else jnp.asarray(t_event, dtype=float)
+    res = _criteria_jit(log, kind, car, te)
     return {c: {k: float(x) for k, x in d.items()} for c, d in res.items()}

@@ -53,6 +53,10 @@ from jax.typing import ArrayLike
 G = 9.81
 LINEAR_AY = 0.3 * G
 """Linear range of the tire, |a_y| [m/s²] (seed 3.5: up to about 0.3 g)."""
+MIN_AY = 0.05 * G
+"""Lower bound of |a_y| [m/s²] for the understeer fits: straight running and the steer-in
+transient carry no understeer information but bias the slope (the lag of r behind δ shifts
+those points off the steady-state line)."""
 LINEAR_ALPHA = math.radians(5.0)
 """Linear range of the tire, |α| [rad] (seed 3.5: about 5°)."""
 RESPONSE_WINDOW = 0.2
@@ -313,14 +317,20 @@ def _ffill(x):
     return out
 
 
+def _linear_ay(ay, valid, ay_max):
+    a = jnp.abs(_f(ay))
+    return _f(valid) * (a <= ay_max) * (a >= MIN_AY)
+
+
 def understeer_gradient(delta, r, v, ay, wheelbase, valid, ay_max: float = LINEAR_AY,
                         v_min: float = 2.0):  # fmt: skip
     """Understeer gradient K from δ = L r/V + K a_y (eq. 3.9 rearranged) on the linear range
-    |a_y| <= `ay_max`, V > `v_min`: slope of δ − L r/V against a_y. Sign-normalised (a left
-    turn gives the same K). Returns K [rad/(m/s²)], K_deg_per_g [deg/g], n_linear."""
+    `MIN_AY` <= |a_y| <= `ay_max`, V > `v_min`: slope of δ − L r/V against a_y.
+    Sign-normalised (a left turn gives the same K).
+    Returns K [rad/(m/s²)], K_deg_per_g [deg/g], n_linear."""
     s = _sign_of(ay, valid)
     vv = jnp.maximum(_f(v), v_min)
-    w = _f(valid) * (jnp.abs(_f(ay)) <= ay_max) * (_f(v) > v_min)
+    w = _linear_ay(ay, valid, ay_max) * (_f(v) > v_min)
     y = s * (_f(delta) - wheelbase * _f(r) / vv)
     k, _, _ = wfit(s * _f(ay), y, w)
     return dict(K=k, K_deg_per_g=jnp.rad2deg(k) * G, n_linear=jnp.sum(w))
@@ -332,7 +342,7 @@ def understeer_constant_radius(delta, ay, v, wheelbase, valid, ay_max: float = L
     slope of the road-wheel angle against a_y and the intercept gives the radius
     `radius_fit` = L/intercept [m]. Returns K, K_deg_per_g, radius_fit, n_linear."""
     s = _sign_of(ay, valid)
-    w = _f(valid) * (jnp.abs(_f(ay)) <= ay_max) * (_f(v) > v_min)
+    w = _linear_ay(ay, valid, ay_max) * (_f(v) > v_min)
     k, a0, _ = wfit(s * _f(ay), s * _f(delta), w)
     return dict(K=k, K_deg_per_g=jnp.rad2deg(k) * G, radius_fit=_safe_div(wheelbase, a0),
                 n_linear=jnp.sum(w))  # fmt: skip
@@ -346,7 +356,7 @@ def understeer_constant_steer(r, v, ay, wheelbase, valid, steer=None, ay_max: fl
     Returns K, K_deg_per_g, n_linear."""
     s = _sign_of(ay, valid)
     vv = jnp.maximum(_f(v), v_min)
-    w = _f(valid) * (jnp.abs(_f(ay)) <= ay_max) * (_f(v) > v_min)
+    w = _linear_ay(ay, valid, ay_max) * (_f(v) > v_min)
     if steer is not None:
         st = _f(steer)
         n = st.shape[0]
