@@ -287,3 +287,23 @@ def pad(logs: Sequence[Log], n: int | None = None) -> Log:
         return eqx.tree_at(lambda q: (q.t, q.valid), out, (t, valid))
 
     return jax.tree.map(lambda *xs: jnp.stack(xs), *[one(lg) for lg in logs])
+
+
+SENSOR_STD = {"vx": 0.05, "r": 0.005, "ax": 0.1, "ay": 0.1, "steer_wheel": 0.002}
+"""Default sensor noise standard deviations (SI units of each channel) for `add_sensor_noise`:
+[ASSUMED] a wheel-speed-based speed, an automotive yaw-rate sensor and accelerometers, and a
+steering-angle sensor of about 0.1°."""
+
+
+def add_sensor_noise(log: Log, key, std: Mapping[str, float] | None = None) -> Log:
+    """`log` with independent zero-mean Gaussian noise of standard deviation `std[channel]`
+    added to each named channel (white, per sample). Pure; vmap it over keys for repeats."""
+    std = dict(SENSOR_STD if std is None else std)
+    names = [k for k in std if getattr(log, k) is not None]
+    keys = jax.random.split(key, max(len(names), 1))
+    upd = {}
+    for k, name in zip(keys, names, strict=False):
+        a = getattr(log, name)
+        upd[name] = a + std[name] * jax.random.normal(k, a.shape, dtype=a.dtype)
+    return eqx.tree_at(lambda lg: [getattr(lg, n) for n in names], log,
+                       [upd[n] for n in names])  # fmt: skip

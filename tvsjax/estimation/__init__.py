@@ -1,0 +1,1 @@
+"""State estimators from logged channels (UKF for sideslip and tire forces: `ukf`)."""
