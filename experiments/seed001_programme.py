@@ -27,25 +27,48 @@ def programme(smoke: bool):
 
     s = 0.5 if smoke else 1.0  # smoke: shorter runs, same procedures
     return [
-        ("ramp_steer", "ramp_steer", dict(speed=15.0, rate_deg_s=20.0, t_start=1.0,
-                                          duration=8.0 * s + 1.0)),  # fmt: skip
-        ("constant_radius_30m", "constant_radius", dict(radius=30.0, v_start=5.0, v_end=14.0,
-                                                        duration=40.0 * s)),  # fmt: skip
-        ("constant_steer_incr_speed", "constant_steer_increasing_speed",
-         dict(steer_deg=45.0, v_start=5.0, accel=0.46, duration=30.0 * s)),
-        ("step_steer", "step_steer", dict(speed=15.0, steer_deg=30.0, t_step=1.0,
-                                          duration=4.0)),  # fmt: skip
-        ("sine_step", "sine_step", dict(speed=15.0, steer_deg=30.0, rate_deg_s=180.0,
-                                        t_start=1.0, duration=4.0)),  # fmt: skip
-        ("impulse_steer", "impulse_steer", dict(speed=15.0, steer_deg=90.0, rise=0.2,
-                                                t_start=1.0, duration=4.0)),  # fmt: skip
+        (
+            "ramp_steer",
+            "ramp_steer",
+            dict(speed=15.0, rate_deg_s=20.0, t_start=1.0, duration=8.0 * s + 1.0),
+        ),
+        (
+            "constant_radius_30m",
+            "constant_radius",
+            dict(radius=30.0, v_start=5.0, v_end=14.0, duration=40.0 * s),
+        ),
+        (
+            "constant_steer_incr_speed",
+            "constant_steer_increasing_speed",
+            dict(steer_deg=45.0, v_start=5.0, accel=0.46, duration=30.0 * s),
+        ),
+        ("step_steer", "step_steer", dict(speed=15.0, steer_deg=30.0, t_step=1.0, duration=4.0)),
+        (
+            "sine_step",
+            "sine_step",
+            dict(speed=15.0, steer_deg=30.0, rate_deg_s=180.0, t_start=1.0, duration=4.0),
+        ),
+        (
+            "impulse_steer",
+            "impulse_steer",
+            dict(speed=15.0, steer_deg=90.0, rise=0.2, t_start=1.0, duration=4.0),
+        ),
         ("full_brake", "braking", dict(speed=19.4, t_brake=1.0, duration=4.0)),
-        ("split_mu_steerback", "split_mu_braking", dict(speed=19.4, mu_low=0.45, t_brake=1.0,
-                                                        duration=4.0)),  # fmt: skip
-        ("split_mu_no_steerback", "split_mu_braking_no_steerback",
-         dict(speed=19.4, mu_low=0.45, t_brake=1.0, duration=4.0)),
-        ("sine_with_dwell", "sine_with_dwell", dict(speed=15.0, steer_deg=60.0, t_start=1.0,
-                                                    duration=6.0)),  # fmt: skip
+        (
+            "split_mu_steerback",
+            "split_mu_braking",
+            dict(speed=19.4, mu_low=0.45, t_brake=1.0, duration=4.0),
+        ),
+        (
+            "split_mu_no_steerback",
+            "split_mu_braking_no_steerback",
+            dict(speed=19.4, mu_low=0.45, t_brake=1.0, duration=4.0),
+        ),
+        (
+            "sine_with_dwell",
+            "sine_with_dwell",
+            dict(speed=15.0, steer_deg=60.0, t_start=1.0, duration=6.0),
+        ),
         ("fishhook", "fishhook", dict(speed=15.0, steer_deg=60.0, t_start=1.0, duration=7.0)),
     ], man
 
@@ -59,8 +82,9 @@ def run(smoke: bool, tv: bool = True) -> dict:
     ms = [man.from_spec(kind, **args) for _, kind, args in progs]
     dur = max(float(m.duration) for m in ms)
     scs = sim.stack_scenarios([sim.Scenario.default(m) for m in ms])
-    cfg = sim.SimConfig(duration=dur, allocation=Allocation.DIFFERENTIABLE if tv
-                        else Allocation.EQUAL)  # fmt: skip
+    cfg = sim.SimConfig(
+        duration=dur, allocation=Allocation.DIFFERENTIABLE if tv else Allocation.EQUAL
+    )
     t0 = time.perf_counter()
     res = jax.block_until_ready(sim.simulate_batch(scs, cfg))
     t_sim = time.perf_counter() - t0
@@ -99,8 +123,10 @@ def print_table(out: dict) -> None:
     from tvsjax.criteria.metrics import UNITS
 
     n, dur, sim_s = len(out["runs"]), out["duration"], out["sim_s"]
-    print(f"simulated {n} procedures ({dur:.0f} s) in {sim_s:.1f} s on {out['backend']} "
-          f"(incl. compilation), TV={out['tv']}")  # fmt: skip
+    print(
+        f"simulated {n} procedures ({dur:.0f} s) in {sim_s:.1f} s on {out['backend']} "
+        f"(incl. compilation), TV={out['tv']}"
+    )
     print(f"{'procedure':28s} {'criterion':28s} {'key':22s} {'value':>12s}  unit")
     for name, row in out["runs"].items():
         flag = "" if row["status"] == 0 else f"  [status {row['status']}]"
@@ -123,8 +149,10 @@ def main(argv=None) -> int:
     out["closed_form_passive"] = closed_form_K()
     print_table(out)
     cf = out["closed_form_passive"]
-    print(f"closed form (passive car, static loads, tire model): C_f = {cf['C_front']:.0f} N/rad, "
-          f"C_r = {cf['C_rear']:.0f} N/rad, K = {cf['K_deg_per_g']:.3f} deg/g")  # fmt: skip
+    print(
+        f"closed form (passive car, static loads, tire model): C_f = {cf['C_front']:.0f} N/rad, "
+        f"C_r = {cf['C_rear']:.0f} N/rad, K = {cf['K_deg_per_g']:.3f} deg/g"
+    )
     if args.out is not None:
         from tvsjax._io import write_json
 

@@ -21,14 +21,22 @@ from pathlib import Path
 def procedures(smoke: bool):
     d = 0.75 if smoke else 1.0
     return [
-        ("ramp_steer", "ramp_steer", dict(speed=15.0, rate_deg_s=20.0, t_start=1.0,
-                                          duration=7.0 * d)),  # fmt: skip
-        ("step_steer", "step_steer", dict(speed=15.0, steer_deg=30.0, t_step=1.0,
-                                          duration=4.0 * d)),  # fmt: skip
-        ("sine_step", "sine_step", dict(speed=15.0, steer_deg=30.0, t_start=1.0,
-                                        duration=4.0 * d)),  # fmt: skip
-        ("impulse_steer", "impulse_steer", dict(speed=15.0, steer_deg=90.0, t_start=1.0,
-                                                duration=3.0)),  # fmt: skip
+        (
+            "ramp_steer",
+            "ramp_steer",
+            dict(speed=15.0, rate_deg_s=20.0, t_start=1.0, duration=7.0 * d),
+        ),
+        (
+            "step_steer",
+            "step_steer",
+            dict(speed=15.0, steer_deg=30.0, t_step=1.0, duration=4.0 * d),
+        ),
+        ("sine_step", "sine_step", dict(speed=15.0, steer_deg=30.0, t_start=1.0, duration=4.0 * d)),
+        (
+            "impulse_steer",
+            "impulse_steer",
+            dict(speed=15.0, steer_deg=90.0, t_start=1.0, duration=3.0),
+        ),
         ("full_brake", "braking", dict(speed=19.4, t_brake=1.0, duration=3.0)),
     ]
 
@@ -55,21 +63,28 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     n = args.n if args.n is not None else (3 if args.smoke else 8)
     drivers = {"robot": human.DriverErrors.robot(), "human": human.DriverErrors.human()}
-    out = repeatability.study(procedures(args.smoke), variants(args.scale), drivers, n,
-                              seed=args.seed)  # fmt: skip
+    out = repeatability.study(
+        procedures(args.smoke), variants(args.scale), drivers, n, seed=args.seed
+    )
     tm = out["timing"]
     va, vb = out["variants"]
-    print(f"{tm['n_runs']} runs ({n} per procedure, variant and driver) of {tm['duration_s']:.1f}"
-          f" s simulated in {tm['simulate_s']:.1f} s on {tm['backend']} (incl. compilation)")
+    print(
+        f"{tm['n_runs']} runs ({n} per procedure, variant and driver) of {tm['duration_s']:.1f}"
+        f" s simulated in {tm['simulate_s']:.1f} s on {tm['backend']} (incl. compilation)"
+    )
     print(f"variants A = {va}, B = {vb}; Welch t-test, separates if p < {out['alpha']}")
-    print(f"{'procedure':14s} {'criterion':42s} {'driver':6s} {'mean A':>11s} {'mean B':>11s}"
-          f" {'std A':>10s} {'std B':>10s} {'p':>9s}  verdict")
+    print(
+        f"{'procedure':14s} {'criterion':42s} {'driver':6s} {'mean A':>11s} {'mean B':>11s}"
+        f" {'std A':>10s} {'std B':>10s} {'p':>9s}  verdict"
+    )
     for pname, p in out["procedures"].items():
         for cname, c in p["criteria"].items():
             for dname, d in c["drivers"].items():
-                print(f"{pname:14s} {cname:42s} {dname:6s} {d['mean'][0]:11.4g} "
-                      f"{d['mean'][1]:11.4g} {d['std'][0]:10.3g} {d['std'][1]:10.3g} "
-                      f"{d['p_value']:9.2g}  {c['verdict'] if dname == 'human' else ''}")
+                print(
+                    f"{pname:14s} {cname:42s} {dname:6s} {d['mean'][0]:11.4g} "
+                    f"{d['mean'][1]:11.4g} {d['std'][0]:10.3g} {d['std'][1]:10.3g} "
+                    f"{d['p_value']:9.2g}  {c['verdict'] if dname == 'human' else ''}"
+                )
         if p["status_nonzero"]:
             print(f"{'':14s} ({p['status_nonzero']} runs with a non-OK simulation status)")
     if args.out is not None:

@@ -85,12 +85,29 @@ def run(smoke: bool, seeds: int = 2) -> dict:
             fy_front_max=float(np.max(np.abs(ef))),
             fy_rear_rms=float(np.sqrt(np.mean(er**2))),
             fy_rear_max=float(np.max(np.abs(er))),
-            beta_true_max_deg=math.degrees(float(np.max(np.abs(np.arctan2(
-                truth[i * seeds].vy, np.maximum(np.abs(truth[i * seeds].vx), 0.5)))))),
+            beta_true_max_deg=math.degrees(
+                float(
+                    np.max(
+                        np.abs(
+                            np.arctan2(
+                                truth[i * seeds].vy, np.maximum(np.abs(truth[i * seeds].vx), 0.5)
+                            )
+                        )
+                    )
+                )
+            ),
             finite=finite,
-        )  # fmt: skip
-    return dict(sim_s=t_sim, ukf_s=t_ukf, n_logs=len(logs), seeds=seeds, duration=dur,
-                backend=jax.default_backend(), noise=ch.SENSOR_STD, rows=rows)  # fmt: skip
+        )
+    return dict(
+        sim_s=t_sim,
+        ukf_s=t_ukf,
+        n_logs=len(logs),
+        seeds=seeds,
+        duration=dur,
+        backend=jax.default_backend(),
+        noise=ch.SENSOR_STD,
+        rows=rows,
+    )
 
 
 def main(argv=None) -> int:
@@ -100,18 +117,31 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     out = run(args.smoke, args.seeds)
-    print(f"{out['n_logs']} noisy logs of {out['duration']:.0f} s; simulation "
-          f"{out['sim_s']:.1f} s, UKF {out['ukf_s']:.1f} s (both incl. compilation) on "
-          f"{out['backend']}")  # fmt: skip
-    hdr = ("manoeuvre", "beta RMS", "beta max", "|beta| true", "Fyf RMS", "Fyf max", "Fyr RMS",
-           "Fyr max", "finite")  # fmt: skip
+    print(
+        f"{out['n_logs']} noisy logs of {out['duration']:.0f} s; simulation "
+        f"{out['sim_s']:.1f} s, UKF {out['ukf_s']:.1f} s (both incl. compilation) on "
+        f"{out['backend']}"
+    )
+    hdr = (
+        "manoeuvre",
+        "beta RMS",
+        "beta max",
+        "|beta| true",
+        "Fyf RMS",
+        "Fyf max",
+        "Fyr RMS",
+        "Fyr max",
+        "finite",
+    )
     print(f"{hdr[0]:20s}" + "".join(f"{h:>12s}" for h in hdr[1:]))
     print(f"{'':20s}" + "".join(f"{u:>12s}" for u in ("deg", "deg", "deg", "N", "N", "N", "N", "")))
     for name, r in out["rows"].items():
-        print(f"{name:20s}{r['beta_rms_deg']:12.3f}{r['beta_max_deg']:12.3f}"
-              f"{r['beta_true_max_deg']:12.3f}{r['fy_front_rms']:12.1f}{r['fy_front_max']:12.1f}"
-              f"{r['fy_rear_rms']:12.1f}{r['fy_rear_max']:12.1f}"
-              f"{str(r['finite']):>12s}")  # fmt: skip
+        print(
+            f"{name:20s}{r['beta_rms_deg']:12.3f}{r['beta_max_deg']:12.3f}"
+            f"{r['beta_true_max_deg']:12.3f}{r['fy_front_rms']:12.1f}{r['fy_front_max']:12.1f}"
+            f"{r['fy_rear_rms']:12.1f}{r['fy_rear_max']:12.1f}"
+            f"{str(r['finite']):>12s}"
+        )
     if args.out is not None:
         from tvsjax._io import write_json
 

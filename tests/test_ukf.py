@@ -37,8 +37,15 @@ def _twin(cfg, sw, v0, key, std=(0.005, 0.05, 0.1, 0.1)):
     _, (xs, ys) = jax.lax.scan(body, (x0, 0.0, 0.0), jnp.arange(n))
     z = jax.random.normal(key, ys.shape) * jnp.asarray(std)
     ym = ys + z
-    inp = ukf.UKFInput(t=jnp.arange(n) * DT, steer_wheel=sw, r=ym[:, 0], vx=ym[:, 1],
-                       ax=ym[:, 2], ay=ym[:, 3], valid=jnp.ones(n))  # fmt: skip
+    inp = ukf.UKFInput(
+        t=jnp.arange(n) * DT,
+        steer_wheel=sw,
+        r=ym[:, 0],
+        vx=ym[:, 1],
+        ax=ym[:, 2],
+        ay=ym[:, 3],
+        valid=jnp.ones(n),
+    )
     return xs, inp
 
 
@@ -76,8 +83,15 @@ def test_finite_and_bounded_at_standstill_and_straight():
     # throughout (the seed skips every update here)
     v = jnp.clip(5.0 * (t - 2.0), 0.0, 15.0)
     ax = jnp.where((t > 2.0) & (t < 5.0), 5.0, 0.0)
-    inp = ukf.UKFInput(t=t, steer_wheel=jnp.zeros(n), r=0.005 * z[0], vx=v + 0.05 * z[1],
-                       ax=ax + 0.1 * z[2], ay=0.1 * z[3], valid=jnp.ones(n))  # fmt: skip
+    inp = ukf.UKFInput(
+        t=t,
+        steer_wheel=jnp.zeros(n),
+        r=0.005 * z[0],
+        vx=v + 0.05 * z[1],
+        ax=ax + 0.1 * z[2],
+        ay=0.1 * z[3],
+        valid=jnp.ones(n),
+    )
     est = ukf.run_jit(cfg, inp)
     x, var = np.asarray(est.x), np.asarray(est.var)
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(var))
@@ -93,8 +107,9 @@ def test_batch_equals_single_runs_and_padding():
     _, a = _twin(cfg, _sine(600, 40.0), 12.0, jax.random.key(2))
     _, b = _twin(cfg, _sine(600, -40.0), 12.0, jax.random.key(3))
     valid = jnp.concatenate([jnp.ones(400), jnp.zeros(200)])
-    b = ukf.UKFInput(**{**{f: getattr(b, f) for f in ukf.UKFInput.__dataclass_fields__},
-                        "valid": valid})  # fmt: skip
+    b = ukf.UKFInput(
+        **{**{f: getattr(b, f) for f in ukf.UKFInput.__dataclass_fields__}, "valid": valid}
+    )
     batch = jax.tree.map(lambda *q: jnp.stack(q), a, b)
     out = ukf.run_batch(cfg, batch)
     for i, one in enumerate((a, b)):

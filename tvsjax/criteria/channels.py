@@ -46,8 +46,19 @@ from jax import Array
 from tvsjax._errors import UserError
 
 WHEELS = ("fl", "fr", "rl", "rr")
-SCALAR_CHANNELS = ("t", "steer_wheel", "vx", "vy", "r", "ax", "ay", "delta", "psi", "y",
-                   "brake_pressure")  # fmt: skip
+SCALAR_CHANNELS = (
+    "t",
+    "steer_wheel",
+    "vx",
+    "vy",
+    "r",
+    "ax",
+    "ay",
+    "delta",
+    "psi",
+    "y",
+    "brake_pressure",
+)
 WHEEL_CHANNELS = ("fy", "alpha", "fz", "wheel_speed")
 CHANNEL_UNITS = {
     "t": "s",
@@ -217,8 +228,9 @@ def load_run_dir(run_dir: str | os.PathLike) -> list[tuple[str, dict, Log]]:
     run_dir = Path(run_dir)
     sp = run_dir / "summary.json"
     if not sp.is_file():
-        raise UserError(f"{run_dir}: no summary.json; pass a 'tvsjax simulate' run directory "
-                        "or a CSV log")  # fmt: skip
+        raise UserError(
+            f"{run_dir}: no summary.json; pass a 'tvsjax simulate' run directory or a CSV log"
+        )
     try:
         summary = json.loads(sp.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
@@ -227,8 +239,10 @@ def load_run_dir(run_dir: str | os.PathLike) -> list[tuple[str, dict, Log]]:
     for entry in summary.get("runs", []):
         csvp = run_dir / "timeseries" / f"{entry['name']}.csv"
         if not csvp.is_file():
-            raise UserError(f"{run_dir}: run {entry['name']!r} has no time series {csvp.name} "
-                            "(was it simulated with timeseries off?)")  # fmt: skip
+            raise UserError(
+                f"{run_dir}: run {entry['name']!r} has no time series {csvp.name} "
+                "(was it simulated with timeseries off?)"
+            )
         out.append((entry["name"], entry, load_csv(csvp)))
     if not out:
         raise UserError(f"{sp}: lists no runs")
@@ -239,8 +253,9 @@ def require(log: Log, channels: Iterable[str], criterion: str) -> None:
     """Raise `UserError` if a channel `criterion` needs is missing from `log`."""
     missing = [c for c in channels if getattr(log, c) is None]
     if missing:
-        names = [f"{c}_{WHEELS[0]}..{c}_{WHEELS[-1]}" if c in WHEEL_CHANNELS else c
-                 for c in missing]  # fmt: skip
+        names = [
+            f"{c}_{WHEELS[0]}..{c}_{WHEELS[-1]}" if c in WHEEL_CHANNELS else c for c in missing
+        ]
         raise UserError(
             f"criterion {criterion!r} needs channel(s) {names}, which the log does not have "
             f"(it has {channel_names(log)})"
@@ -305,5 +320,4 @@ def add_sensor_noise(log: Log, key, std: Mapping[str, float] | None = None) -> L
     for k, name in zip(keys, names, strict=False):
         a = getattr(log, name)
         upd[name] = a + std[name] * jax.random.normal(k, a.shape, dtype=a.dtype)
-    return eqx.tree_at(lambda lg: [getattr(lg, n) for n in names], log,
-                       [upd[n] for n in names])  # fmt: skip
+    return eqx.tree_at(lambda lg: [getattr(lg, n) for n in names], log, [upd[n] for n in names])

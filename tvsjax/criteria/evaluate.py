@@ -73,8 +73,11 @@ KIND_CRITERIA: dict[str, tuple[str, ...]] = {
     "ramp_steer": (*_LATERAL, "understeer_gradient"),
     "constant_radius": (*_LATERAL, "understeer_constant_radius", "understeer_gradient"),
     "skidpad": (*_LATERAL, "understeer_constant_radius", "understeer_gradient"),
-    "constant_steer_increasing_speed": (*_LATERAL, "understeer_constant_steer",
-                                        "understeer_gradient"),  # fmt: skip
+    "constant_steer_increasing_speed": (
+        *_LATERAL,
+        "understeer_constant_steer",
+        "understeer_gradient",
+    ),
     "constant_velocity_turn": ("step_response", "understeer_gradient"),
     "step_steer": ("step_response", "responsiveness"),
     "sine_step": ("step_response", "responsiveness", *_LATERAL),
@@ -88,7 +91,7 @@ KIND_CRITERIA: dict[str, tuple[str, ...]] = {
 """Manoeuvre kind -> the criteria its run yields."""
 
 # channels each criterion needs (beyond t); "axle" = per-wheel alpha/fy/fz or vy for the
-# single-track derivation (resolved in `_axle`)
+# single-track derivation (resolved in `axle_quantities`)
 _NEEDS = {
     "cornering_stiffness": ("vx", "r", "ay", "axle"),
     "slip_curve_front": ("vx", "r", "ay", "axle"),
@@ -112,23 +115,25 @@ _MIN_SECONDS = {
 }
 
 
-def _delta(log: Log, car: Car) -> Array:
+def road_wheel_angle(log: Log, car: Car) -> Array:
+    """The log's road-wheel angle δ [rad]: `delta`, else `steer_ratio` · `steer_wheel`."""
     return log.delta if log.delta is not None else car.steer_ratio * log.steer_wheel
 
 
-def _axle(log: Log, car: Car):
-    """(α_f, F_yf, α_r, F_yr, F_zf, F_zr), each (n,)."""
+def axle_quantities(log: Log, car: Car):
+    """(α_f, F_yf, α_r, F_yr, F_zf, F_zr) [rad, N], each (n,): axle means of the slip angles
+    and sums of the forces and loads from the per-wheel channels, else the single-track
+    relations (module docstring) and static loads."""
     if log.alpha is not None and log.fy is not None:
         af = 0.5 * (log.alpha[:, 0] + log.alpha[:, 1])
         ar = 0.5 * (log.alpha[:, 2] + log.alpha[:, 3])
         fyf = log.fy[:, 0] + log.fy[:, 1]
         fyr = log.fy[:, 2] + log.fy[:, 3]
     else:
-        delta = _delta(log, car)
+        delta = road_wheel_angle(log, car)
         af, ar = M.axle_slip_angles(log.vx, log.vy, log.r, delta, car.lf, car.lr)
         r_dot = jnp.gradient(log.r, log.t)
-        fyf, fyr = M.axle_forces_from_accel(car.mass, car.lf, car.lr, car.izz, log.ay, r_dot,
-                                            delta)  # fmt: skip
+        fyf, fyr = M.axle_forces_from_accel(car.mass, car.lf, car.lr, car.izz, log.ay, r_dot, delta)
     if log.fz is not None:
         fzf = log.fz[:, 0] + log.fz[:, 1]
         fzr = log.fz[:, 2] + log.fz[:, 3]
@@ -168,23 +173,28 @@ def criteria_of(log: Log, kind: str, car: Car, t_event=None) -> dict[str, dict[s
 def _one(log: Log, name: str, car: Car, t_event):
     v, t = log.valid, log.t
     if name in _LATERAL:
-        af, fyf, ar, fyr, fzf, fzr = _axle(log, car)
+        af, fyf, ar, fyr, fzf, fzr = axle_quantities(log, car)
         if name == "cornering_stiffness":
             return M.cornering_stiffness(af, fyf, ar, fyr, fzf, fzr, log.ay, v)
         a, f = (af, fyf) if name == "slip_curve_front" else (ar, fyr)
         res = M.slip_curve(a, f, v)
         return {k: x for k, x in res.items() if not k.startswith("curve_")}
     if name == "understeer_gradient":
-        return M.understeer_gradient(_delta(log, car), log.r, log.vx, log.ay, car.wheelbase, v)
+        return M.understeer_gradient(
+            road_wheel_angle(log, car), log.r, log.vx, log.ay, car.wheelbase, v
+        )
     if name == "understeer_constant_radius":
-        return M.understeer_constant_radius(_delta(log, car), log.ay, log.vx, car.wheelbase, v)
+        return M.understeer_constant_radius(
+            road_wheel_angle(log, car), log.ay, log.vx, car.wheelbase, v
+        )
     if name == "understeer_constant_steer":
-        return M.understeer_constant_steer(log.r, log.vx, log.ay, car.wheelbase, v,
-                                           _delta(log, car))
+        return M.understeer_constant_steer(
+            log.r, log.vx, log.ay, car.wheelbase, v, road_wheel_angle(log, car)
+        )
     if name == "step_response":
         return M.step_response(t, log.steer_wheel, log.r, v, t_event)
     if name == "responsiveness":
-        return M.responsiveness(t, _delta(log, car), log.r, v, t_event)
+        return M.responsiveness(t, road_wheel_angle(log, car), log.r, v, t_event)
     if name == "friction":
         tb = M.brake_onset(t, log.ax, v)
         return M.friction_from_braking(t, log.ax, log.vx, v, tb)
@@ -200,8 +210,9 @@ def _one(log: Log, name: str, car: Car, t_event):
 _criteria_jit = eqx.filter_jit(criteria_of)
 
 
-def evaluate(log: Log, kind: str, car: Car | None = None,
-             t_event: float | None = None) -> dict[str, dict[str, float]]:  # fmt: skip
+def evaluate(
+    log: Log, kind: str, car: Car | None = None, t_event: float | None = None
+) -> dict[str, dict[str, float]]:
     """Eager: validate `log` for each criterion of `kind` (channels, length), compute, return
     floats. Raises `UserError` naming the missing channel or the criterion a log is too short
     for."""
@@ -216,16 +227,26 @@ def evaluate(log: Log, kind: str, car: Car | None = None,
             elif t_event is not None:
                 t0 = float(t_event)
             else:
-                t0 = float(M.steer_onset(log.t, log.steer_wheel if log.steer_wheel is not None
-                                         else log.delta, log.valid))  # fmt: skip
+                t0 = float(
+                    M.steer_onset(
+                        log.t,
+                        log.steer_wheel if log.steer_wheel is not None else log.delta,
+                        log.valid,
+                    )
+                )
             require_duration(log, t0, _MIN_SECONDS[name], name)
         if name == "sine_with_dwell":
             tc = float(M.completion_of_steer(log.t, log.steer_wheel, log.valid))
             require_duration(log, tc, 1.75, name)
-        if name in ("cornering_stiffness", "understeer_gradient", "understeer_constant_radius",
-                    "understeer_constant_steer"):  # fmt: skip
-            nlin = int(np.sum((np.abs(np.asarray(log.ay)) <= M.LINEAR_AY)
-                              & (np.asarray(log.valid) > 0)))  # fmt: skip
+        if name in (
+            "cornering_stiffness",
+            "understeer_gradient",
+            "understeer_constant_radius",
+            "understeer_constant_steer",
+        ):
+            nlin = int(
+                np.sum((np.abs(np.asarray(log.ay)) <= M.LINEAR_AY) & (np.asarray(log.valid) > 0))
+            )
             if nlin < 10:
                 raise UserError(
                     f"criterion {name!r}: only {nlin} samples in the linear range "

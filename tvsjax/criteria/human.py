@@ -52,13 +52,27 @@ class DriverErrors(eqx.Module):
 
     @classmethod
     def human(cls) -> DriverErrors:
-        return cls(amp=_f(0.05), timing=_f(0.1), rate=_f(0.10), offset=_f(math.radians(0.5)),
-                   wander=_f(math.radians(1.0)), speed=_f(0.02), lookahead=_f(0.15))  # fmt: skip
+        return cls(
+            amp=_f(0.05),
+            timing=_f(0.1),
+            rate=_f(0.10),
+            offset=_f(math.radians(0.5)),
+            wander=_f(math.radians(1.0)),
+            speed=_f(0.02),
+            lookahead=_f(0.15),
+        )
 
     @classmethod
     def robot(cls) -> DriverErrors:
-        return cls(amp=_f(0.002), timing=_f(0.002), rate=_f(0.002), offset=_f(math.radians(0.05)),
-                   wander=_f(0.0), speed=_f(0.005), lookahead=_f(0.0))  # fmt: skip
+        return cls(
+            amp=_f(0.002),
+            timing=_f(0.002),
+            rate=_f(0.002),
+            offset=_f(math.radians(0.05)),
+            wander=_f(0.0),
+            speed=_f(0.005),
+            lookahead=_f(0.0),
+        )
 
 
 def perturb(m: Manoeuvre, err: DriverErrors, key: Array) -> Manoeuvre:
@@ -72,16 +86,22 @@ def perturb(m: Manoeuvre, err: DriverErrors, key: Array) -> Manoeuvre:
     scale = jnp.maximum(1.0 + err.rate * z[2], 0.2)
     t_src = t0 + (tk - t0 - err.timing * z[1]) / scale
     base = jnp.interp(t_src, m.steer_t, m.steer_v)
-    wander = err.wander / jnp.sqrt(1.5) * jnp.sum(jnp.sin(2 * jnp.pi * freq * tk[:, None] + phi),
-                                                  axis=1)  # fmt: skip
+    wander = (
+        err.wander / jnp.sqrt(1.5) * jnp.sum(jnp.sin(2 * jnp.pi * freq * tk[:, None] + phi), axis=1)
+    )
     sv = (1.0 + err.amp * z[0]) * base + err.offset * z[3] + wander
     vs = jnp.maximum(1.0 + err.speed * z[4], 0.1)
     return eqx.tree_at(
         lambda q: (q.steer_t, q.steer_v, q.speed_v, q.v0, q.lookahead_time),
         m,
-        (tk, sv, m.speed_v * vs, m.v0 * vs,
-         m.lookahead_time * jnp.maximum(1.0 + err.lookahead * z[5], 0.2)),
-    )  # fmt: skip
+        (
+            tk,
+            sv,
+            m.speed_v * vs,
+            m.v0 * vs,
+            m.lookahead_time * jnp.maximum(1.0 + err.lookahead * z[5], 0.2),
+        ),
+    )
 
 
 def repeats(m: Manoeuvre, err: DriverErrors, key: Array, n: int) -> Manoeuvre:

@@ -192,8 +192,9 @@ def brake_onset(t: ArrayLike, ax: ArrayLike, valid: ArrayLike, level: float = 0.
     return jnp.where(found > 0, tc, _f(t)[0])
 
 
-def completion_of_steer(t: ArrayLike, steer: ArrayLike, valid: ArrayLike,
-                        frac: float = 0.02) -> Array:  # fmt: skip
+def completion_of_steer(
+    t: ArrayLike, steer: ArrayLike, valid: ArrayLike, frac: float = 0.02
+) -> Array:
     """Completion of steer [s] (FMVSS 126 COS): last time |δ_sw| is above `frac` of its
     maximum, i.e. when the steering has returned to zero."""
     t, a = _f(t), jnp.abs(_f(steer)) * _f(valid)
@@ -229,8 +230,18 @@ def axle_slip_angles(vx, vy, r, delta, lf, lr):
 # --- criteria ---------------------------------------------------------------------------------
 
 
-def cornering_stiffness(alpha_f, fy_f, alpha_r, fy_r, fz_f, fz_r, ay, valid,
-                        ay_max: float = LINEAR_AY, alpha_max: float = LINEAR_ALPHA):  # fmt: skip
+def cornering_stiffness(
+    alpha_f,
+    fy_f,
+    alpha_r,
+    fy_r,
+    fz_f,
+    fz_r,
+    ay,
+    valid,
+    ay_max: float = LINEAR_AY,
+    alpha_max: float = LINEAR_ALPHA,
+):
     """Cornering stiffness per axle (seed 3.5, 5.1) on the linear range.
 
     Args: axle slip angles α_f, α_r [rad] (mean of the axle's wheels), axle lateral forces
@@ -322,8 +333,9 @@ def _linear_ay(ay, valid, ay_max):
     return _f(valid) * (a <= ay_max) * (a >= MIN_AY)
 
 
-def understeer_gradient(delta, r, v, ay, wheelbase, valid, ay_max: float = LINEAR_AY,
-                        v_min: float = 2.0):  # fmt: skip
+def understeer_gradient(
+    delta, r, v, ay, wheelbase, valid, ay_max: float = LINEAR_AY, v_min: float = 2.0
+):
     """Understeer gradient K from δ = L r/V + K a_y (eq. 3.9 rearranged) on the linear range
     `MIN_AY` <= |a_y| <= `ay_max`, V > `v_min`: slope of δ − L r/V against a_y.
     Sign-normalised (a left turn gives the same K).
@@ -336,20 +348,34 @@ def understeer_gradient(delta, r, v, ay, wheelbase, valid, ay_max: float = LINEA
     return dict(K=k, K_deg_per_g=jnp.rad2deg(k) * G, n_linear=jnp.sum(w))
 
 
-def understeer_constant_radius(delta, ay, v, wheelbase, valid, ay_max: float = LINEAR_AY,
-                               v_min: float = 2.0):  # fmt: skip
+def understeer_constant_radius(
+    delta, ay, v, wheelbase, valid, ay_max: float = LINEAR_AY, v_min: float = 2.0
+):
     """Constant-radius method (seed 4.1.4): on a fixed radius R, δ = L/R + K a_y, so K is the
     slope of the road-wheel angle against a_y and the intercept gives the radius
     `radius_fit` = L/intercept [m]. Returns K, K_deg_per_g, radius_fit, n_linear."""
     s = _sign_of(ay, valid)
     w = _linear_ay(ay, valid, ay_max) * (_f(v) > v_min)
     k, a0, _ = wfit(s * _f(ay), s * _f(delta), w)
-    return dict(K=k, K_deg_per_g=jnp.rad2deg(k) * G, radius_fit=_safe_div(wheelbase, a0),
-                n_linear=jnp.sum(w))  # fmt: skip
+    return dict(
+        K=k,
+        K_deg_per_g=jnp.rad2deg(k) * G,
+        radius_fit=_safe_div(wheelbase, a0),
+        n_linear=jnp.sum(w),
+    )
 
 
-def understeer_constant_steer(r, v, ay, wheelbase, valid, steer=None, ay_max: float = LINEAR_AY,
-                              v_min: float = 2.0, hold_tol: float = 0.02):  # fmt: skip
+def understeer_constant_steer(
+    r,
+    v,
+    ay,
+    wheelbase,
+    valid,
+    steer=None,
+    ay_max: float = LINEAR_AY,
+    v_min: float = 2.0,
+    hold_tol: float = 0.02,
+):
     """Constant steer, increasing speed (seed 4.1.5): δ fixed, so L/R = L r/V = δ − K a_y and
     K = −d(L r/V)/da_y. Only samples where the steering is held (`steer` within `hold_tol`
     of its value over the second half of the run) count, so the steer-in is excluded.
@@ -410,8 +436,9 @@ def responsiveness(t, delta, r, valid, t_event=None, window: float = RESPONSE_WI
     return dict(responsiveness=b, t_event=t0, found=ok)
 
 
-def friction_from_braking(t, ax, vx, valid, t_brake=None, settle: float = 0.3,
-                          v_min: float = 2.0, g: float = G):  # fmt: skip
+def friction_from_braking(
+    t, ax, vx, valid, t_brake=None, settle: float = 0.3, v_min: float = 2.0, g: float = G
+):
     """Road friction from a full-brake run (seed 5.9): μ = −mean(a_x)/g over the window from
     `settle` s after the brake onset (`brake_onset` if None) until the speed first drops below
     `v_min` [m/s] (the ABS-controlled phase; A.5 takes the ABS flag window)."""
@@ -421,8 +448,9 @@ def friction_from_braking(t, ax, vx, valid, t_brake=None, settle: float = 0.3,
     t_slow, found = first_crossing(t, -_f(vx), -v_min, after)
     w = after * (t <= t_slow)
     a = wmean(ax, w)
-    return dict(mu=-a / g, a_mean=a, t_from=tb + settle, t_to=t_slow,
-                found=found * (jnp.sum(w) >= 3))  # fmt: skip
+    return dict(
+        mu=-a / g, a_mean=a, t_from=tb + settle, t_to=t_slow, found=found * (jnp.sum(w) >= 3)
+    )
 
 
 def split_mu(t, steer, r, vx, valid, t_brake=None, stop_speed: float = 0.5, vy=None):

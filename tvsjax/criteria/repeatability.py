@@ -23,17 +23,30 @@ from tvsjax.criteria import human
 from tvsjax.criteria.evaluate import Car, criteria_of
 
 HEADLINE = {
-    "ramp_steer": [("cornering_stiffness", "C_front"), ("cornering_stiffness", "C_rear"),
-                   ("understeer_gradient", "K_deg_per_g"), ("slip_curve_front", "F_peak")],
-    "step_steer": [("step_response", "gain"), ("step_response", "T_90"),
-                   ("step_response", "overshoot"), ("responsiveness", "responsiveness")],
-    "sine_step": [("step_response", "gain"), ("step_response", "T_peak"),
-                  ("cornering_stiffness", "C_front")],
+    "ramp_steer": [
+        ("cornering_stiffness", "C_front"),
+        ("cornering_stiffness", "C_rear"),
+        ("understeer_gradient", "K_deg_per_g"),
+        ("slip_curve_front", "F_peak"),
+    ],
+    "step_steer": [
+        ("step_response", "gain"),
+        ("step_response", "T_90"),
+        ("step_response", "overshoot"),
+        ("responsiveness", "responsiveness"),
+    ],
+    "sine_step": [
+        ("step_response", "gain"),
+        ("step_response", "T_peak"),
+        ("cornering_stiffness", "C_front"),
+    ],
     "impulse_steer": [("responsiveness", "responsiveness")],
     "braking": [("friction", "mu")],
-    "constant_radius": [("understeer_constant_radius", "K_deg_per_g"),
-                        ("cornering_stiffness", "C_front")],
-}  # fmt: skip
+    "constant_radius": [
+        ("understeer_constant_radius", "K_deg_per_g"),
+        ("cornering_stiffness", "C_front"),
+    ],
+}
 """The criteria reported per procedure kind (criterion, key)."""
 
 
@@ -74,20 +87,31 @@ def study(
                     ms.append(jax.tree.map(lambda a, i=i: a[i], rep))
                     labels.append((pname, kind, vname, dname, i))
     dur = max(float(m.duration) for m in ms)
-    scs = sim.stack_scenarios([
-        sim.Scenario(plant=variants[lab[2]], controller=ControllerParams.per22(),
-                     driver=DriverParams.default(), manoeuvre=m,
-                     seed=jax.numpy.asarray(j, dtype=jax.numpy.uint32))
-        for j, (m, lab) in enumerate(zip(ms, labels, strict=True))
-    ])  # fmt: skip
+    scs = sim.stack_scenarios(
+        [
+            sim.Scenario(
+                plant=variants[lab[2]],
+                controller=ControllerParams.per22(),
+                driver=DriverParams.default(),
+                manoeuvre=m,
+                seed=jax.numpy.asarray(j, dtype=jax.numpy.uint32),
+            )
+            for j, (m, lab) in enumerate(zip(ms, labels, strict=True))
+        ]
+    )
     cfg = sim.SimConfig(duration=dur) if sim_config is None else sim_config
     progress(f"simulating {len(ms)} runs of {dur:.1f} s ...")
     t0 = time.perf_counter()
     res = jax.block_until_ready(sim.simulate_batch(scs, cfg))
     t_sim = time.perf_counter() - t0
     car = Car.from_plant()
-    out: dict = {"procedures": {}, "n_repeat": n_repeat, "variants": vnames, "drivers": dnames,
-                 "alpha": alpha}  # fmt: skip
+    out: dict = {
+        "procedures": {},
+        "n_repeat": n_repeat,
+        "variants": vnames,
+        "drivers": dnames,
+        "alpha": alpha,
+    }
     status = np.asarray(res.status)
     for pname, kind, _ in procedures:
         idx = [j for j, lab in enumerate(labels) if lab[0] == pname]
@@ -108,8 +132,11 @@ def study(
             for dname in dnames:
                 groups = []
                 for vname in vnames:
-                    sel = [n for n, j in enumerate(idx) if labels[j][2] == vname
-                           and labels[j][3] == dname]  # fmt: skip
+                    sel = [
+                        n
+                        for n, j in enumerate(idx)
+                        if labels[j][2] == vname and labels[j][3] == dname
+                    ]
                     groups.append(x[sel])
                 a, b = groups
                 diff = float(np.mean(b) - np.mean(a))
@@ -134,12 +161,20 @@ def study(
             "criteria": crit_out,
             "status_nonzero": int(np.sum(status[idx] != 0)),
         }
-    out["timing"] = {"simulate_s": t_sim, "n_runs": len(ms), "duration_s": dur,
-                     "backend": jax.default_backend()}  # fmt: skip
+    out["timing"] = {
+        "simulate_s": t_sim,
+        "n_runs": len(ms),
+        "duration_s": dur,
+        "backend": jax.default_backend(),
+    }
     return out
 
 
 def _verdict(sep: Mapping[str, bool]) -> str:
     r, h = sep.get("robot", False), sep.get("human", False)
-    return {(True, True): "both", (True, False): "robot only", (False, True): "human only",
-            (False, False): "neither"}[(r, h)]  # fmt: skip
+    return {
+        (True, True): "both",
+        (True, False): "robot only",
+        (False, True): "human only",
+        (False, False): "neither",
+    }[(r, h)]

@@ -126,16 +126,34 @@ class UKFConfig(eqx.Module):
         splits the lateral transfer by the static weight, b/L on the front."""
         a, b = 1.3, 1.7
         return cls(
-            mass=_f(2195.0), izz=_f(4588.0), lf=_f(a), lr=_f(b), sf=_f(0.813), sr=_f(0.813),
-            h_cg=_f(0.67164), g=_f(9.81), roll_split_front=_f(b / (a + b)), cla=_f(0.0),
-            cda=_f(0.0), rho_air=_f(1.225), c_y=_f(33500.0), fz_nom=_f(5000.0),
-            c_load_exp=_f(0.0), mu=_f(0.7), sigma=_f([0.001, 0.001]), fx_front_share=_f(1.0),
+            mass=_f(2195.0),
+            izz=_f(4588.0),
+            lf=_f(a),
+            lr=_f(b),
+            sf=_f(0.813),
+            sr=_f(0.813),
+            h_cg=_f(0.67164),
+            g=_f(9.81),
+            roll_split_front=_f(b / (a + b)),
+            cla=_f(0.0),
+            cda=_f(0.0),
+            rho_air=_f(1.225),
+            c_y=_f(33500.0),
+            fz_nom=_f(5000.0),
+            c_load_exp=_f(0.0),
+            mu=_f(0.7),
+            sigma=_f([0.001, 0.001]),
+            fx_front_share=_f(1.0),
             steer_poly=_f([2.0199e-14, -1.007e-11, 1.0178e-8, -4.0401e-6, 0.064143, -0.076045]),
             q=_f([1e-3, 1e-3, 1e-6, 0.01, 0.01, 0.01, 0.01, 0.01, 0.0]) / 0.1,
             r_meas=_f([1e-4, 1e-4, 1e-4, 1e-4]),
             p0=_f([1e-3, 1e-3, 1e-3, 0.5, 0.5, 0.5, 0.5, 0.05, 0.0]),
-            v0=_f(1.0), v_obs=_f(3.0), tau_beta=_f(0.5), v_relax=_f(0.5), gate=_f(18.47),
-        )  # fmt: skip
+            v0=_f(1.0),
+            v_obs=_f(3.0),
+            tau_beta=_f(0.5),
+            v_relax=_f(0.5),
+            gate=_f(18.47),
+        )
 
     @classmethod
     def per22(cls, plant=None, *, sensor_std=(0.05, 0.005, 0.1, 0.1)) -> UKFConfig:
@@ -168,21 +186,41 @@ class UKFConfig(eqx.Module):
         poly = np.polyfit(sw, rw, 3)
         s_v, s_r, s_a, _ = sensor_std
         return cls(
-            mass=_f(m), izz=p.izz, lf=_f(lf), lr=_f(lr), sf=geo.sf, sr=geo.sr, h_cg=p.h_cg,
-            g=_f(g), roll_split_front=p.roll_split_front, cla=p.cla, cda=p.cda,
-            rho_air=p.rho_air, c_y=_f(c0), fz_nom=_f(fz0), c_load_exp=_f(expo), mu=_f(mu),
-            sigma=_f([0.05, 0.05]), fx_front_share=_f(0.5), steer_poly=_f(poly),
+            mass=_f(m),
+            izz=p.izz,
+            lf=_f(lf),
+            lr=_f(lr),
+            sf=geo.sf,
+            sr=geo.sr,
+            h_cg=p.h_cg,
+            g=_f(g),
+            roll_split_front=p.roll_split_front,
+            cla=p.cla,
+            cda=p.cda,
+            rho_air=p.rho_air,
+            c_y=_f(c0),
+            fz_nom=_f(fz0),
+            c_load_exp=_f(expo),
+            mu=_f(mu),
+            sigma=_f([0.05, 0.05]),
+            fx_front_share=_f(0.5),
+            steer_poly=_f(poly),
             q=_f([0.5, 1.0, 1e-2, 4e4, 4e4, 4e4, 4e4, 4e5, 4e3]),
             r_meas=_f([s_r**2, s_v**2, s_a**2, sensor_std[3] ** 2]),
             p0=_f([1e-2, 1.0, 1e-3, 1e4, 1e4, 1e4, 1e4, 1e5, 1e4]),
-            v0=_f(1.0), v_obs=_f(3.0), tau_beta=_f(0.3), v_relax=_f(0.5), gate=_f(18.47),
-        )  # fmt: skip
+            v0=_f(1.0),
+            v_obs=_f(3.0),
+            tau_beta=_f(0.3),
+            v_relax=_f(0.5),
+            gate=_f(18.47),
+        )
 
     def scale(self) -> Array:
         """Characteristic size of each state (the filter works on x / scale)."""
         fz = self.mass * self.g / 4.0
-        return jnp.stack([_f(1.0), _f(10.0), _f(0.1), fz, fz, fz, fz, 4 * fz,
-                          fz * (self.lf + self.lr)])  # fmt: skip
+        return jnp.stack(
+            [_f(1.0), _f(10.0), _f(0.1), fz, fz, fz, fz, 4 * fz, fz * (self.lf + self.lr)]
+        )
 
 
 class UKFInput(eqx.Module):
@@ -223,8 +261,15 @@ def inputs_from_log(log) -> UKFInput:
     from tvsjax.criteria.channels import require
 
     require(log, ("steer_wheel", "r", "vx", "ax", "ay"), "ukf")
-    return UKFInput(t=log.t, steer_wheel=log.steer_wheel, r=log.r, vx=log.vx, ax=log.ax,
-                    ay=log.ay, valid=log.valid)  # fmt: skip
+    return UKFInput(
+        t=log.t,
+        steer_wheel=log.steer_wheel,
+        r=log.r,
+        vx=log.vx,
+        ax=log.ax,
+        ay=log.ay,
+        valid=log.valid,
+    )
 
 
 # --- model --------------------------------------------------------------------------------------
@@ -245,8 +290,9 @@ def wheel_loads(cfg: UKFConfig, v, ax, ay) -> Array:
     mh = cfg.mass * ay * cfg.h_cg
     dlf = cfg.roll_split_front * mh / (2 * cfg.sf)
     dlr = (1 - cfg.roll_split_front) * mh / (2 * cfg.sr)
-    return jnp.stack([front - dlong + dlf, front - dlong - dlf, rear + dlong + dlr,
-                      rear + dlong - dlr])  # fmt: skip
+    return jnp.stack(
+        [front - dlong + dlf, front - dlong - dlf, rear + dlong + dlr, rear + dlong - dlr]
+    )
 
 
 def tire_lateral(cfg: UKFConfig, alpha, fz) -> Array:
@@ -315,8 +361,9 @@ def process(cfg: UKFConfig, x, delta, ax_m, ay_m, dt) -> Array:
 def measure(cfg: UKFConfig, x, delta) -> Array:
     """Predicted (r, v_x, a_x, a_y) of the physical state x."""
     sfx, sfy, _ = _body(cfg, x, delta, x[1])
-    return jnp.stack([x[0], x[1] * jnp.cos(x[2]), (sfx - _drag(cfg, x[1])) / cfg.mass,
-                      sfy / cfg.mass])  # fmt: skip
+    return jnp.stack(
+        [x[0], x[1] * jnp.cos(x[2]), (sfx - _drag(cfg, x[1])) / cfg.mass, sfy / cfg.mass]
+    )
 
 
 # --- filter -------------------------------------------------------------------------------------
