@@ -187,17 +187,21 @@ def test_seed001_manoeuvres_build_and_batch():
 def test_human_and_robot_error_distributions():
     m = man.step_steer(15.0, steer_deg=40.0, t_step=1.0, step_time=0.15, duration=4.0)
     n = 400
-    hum = human.repeats(m, human.DriverErrors.human(), jax.random.key(0), n)
-    rob = human.repeats(m, human.DriverErrors.robot(), jax.random.key(1), n)
+    rep = jax.jit(lambda e, k: human.repeats(m, e, k, n))
+    hum = rep(human.DriverErrors.human(), jax.random.key(0))
+    rob = rep(human.DriverErrors.robot(), jax.random.key(1))
+    held_at = jax.jit(jax.vmap(lambda q: man.steer_at(q, 3.5)))
     a = math.radians(40.0)
     # held amplitude (plus offset and wander) relative to the nominal: human σ ≈ 5 % amplitude,
     # 0.5° offset and 1° wander, i.e. sqrt((0.05·40)² + 0.5² + 1²) = 2.29° at 1σ
-    held = np.asarray(jax.vmap(lambda q: man.steer_at(q, 3.5))(hum))
+    held = np.asarray(held_at(hum))
     np.testing.assert_allclose(np.std(np.rad2deg(held)), math.hypot(2.0, 0.5, 1.0), rtol=0.15)
     np.testing.assert_allclose(np.mean(held), a, rtol=0.02)
     # timing: the 50 % crossing of the steer spreads with σ_T = 0.1 s (plus the rate error)
     tt = jnp.linspace(0.0, 4.0, 4001)
-    t50 = np.asarray(jax.vmap(lambda q: tt[jnp.argmax(jnp.abs(man.steer_at(q, tt)) > a / 2)])(hum))
+    t50 = np.asarray(
+        jax.jit(jax.vmap(lambda q: tt[jnp.argmax(jnp.abs(man.steer_at(q, tt)) > a / 2)]))(hum)
+    )
     assert 0.08 < np.std(t50) < 0.13
-    held_r = np.asarray(jax.vmap(lambda q: man.steer_at(q, 3.5))(rob))
+    held_r = np.asarray(held_at(rob))
     assert np.std(np.rad2deg(held_r)) < 0.15  # the robot: 0.2 % of 40° and 0.05°

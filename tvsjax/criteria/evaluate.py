@@ -13,6 +13,7 @@ assume no direct yaw moment).
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -208,6 +209,9 @@ def _one(log: Log, name: str, car: Car, t_event):
 
 
 _criteria_jit = eqx.filter_jit(criteria_of)
+_brake_onset = jax.jit(M.brake_onset)
+_steer_onset = jax.jit(M.steer_onset)
+_completion = jax.jit(M.completion_of_steer)
 
 
 def evaluate(
@@ -223,12 +227,12 @@ def evaluate(
         _check(log, name)
         if name in _MIN_SECONDS and name != "sine_with_dwell":
             if name in ("friction", "split_mu"):
-                t0 = float(M.brake_onset(log.t, log.ax, log.valid))
+                t0 = float(_brake_onset(log.t, log.ax, log.valid))
             elif t_event is not None:
                 t0 = float(t_event)
             else:
                 t0 = float(
-                    M.steer_onset(
+                    _steer_onset(
                         log.t,
                         log.steer_wheel if log.steer_wheel is not None else log.delta,
                         log.valid,
@@ -236,7 +240,7 @@ def evaluate(
                 )
             require_duration(log, t0, _MIN_SECONDS[name], name)
         if name == "sine_with_dwell":
-            tc = float(M.completion_of_steer(log.t, log.steer_wheel, log.valid))
+            tc = float(_completion(log.t, log.steer_wheel, log.valid))
             require_duration(log, tc, 1.75, name)
         if name in (
             "cornering_stiffness",

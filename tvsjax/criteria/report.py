@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -115,6 +116,9 @@ def table_csv(rows: list[dict]) -> str:
 # --- figures ------------------------------------------------------------------------------------
 
 
+_slip_curve = jax.jit(M.slip_curve, static_argnames="n_bins")
+
+
 def _save(fig, path: Path) -> None:
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png", dpi=100)
@@ -136,7 +140,7 @@ def fig_slip_curve(log: Log, car: Car, res: dict, title: str):
     ):
         ax = fig.add_subplot(1, 2, i + 1)
         ax.plot(np.rad2deg(a[v]), f[v], ".", ms=2, alpha=0.4, label="samples")
-        sc = M.slip_curve(jnp.asarray(a), jnp.asarray(f), jnp.asarray(log.valid))
+        sc = _slip_curve(jnp.asarray(a), jnp.asarray(f), jnp.asarray(log.valid))
         cnt = np.asarray(sc["curve_count"]) > 0
         ax.plot(
             np.rad2deg(np.asarray(sc["curve_alpha"])[cnt]),
