@@ -205,3 +205,20 @@ def test_human_and_robot_error_distributions():
     assert 0.08 < np.std(t50) < 0.13
     held_r = np.asarray(held_at(rob))
     assert np.std(np.rad2deg(held_r)) < 0.15  # the robot: 0.2 % of 40° and 0.05°
+
+
+@pytest.mark.slow
+def test_programme_and_repeatability_experiments_smoke(tmp_path, capsys):
+    import sys
+
+    sys.path.insert(0, "experiments")
+    import seed001_programme
+    import seed001_repeatability
+
+    assert seed001_programme.main(["--smoke", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "seed001_programme.json").read_text())
+    assert doc["runs"]["ramp_steer"]["criteria"]["cornering_stiffness"]["C_front"] > 0
+    assert seed001_repeatability.main(["--smoke", "--n", "2", "--out", str(tmp_path)]) == 0
+    rep = json.loads((tmp_path / "seed001_repeatability.json").read_text())
+    verdicts = {c["verdict"] for p in rep["procedures"].values() for c in p["criteria"].values()}
+    assert verdicts <= {"both", "robot only", "human only", "neither"}

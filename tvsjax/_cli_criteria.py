@@ -34,7 +34,9 @@ def register(subparsers) -> None:
         "--kind",
         choices=sorted(KIND_CRITERIA),
         default=None,
-        help="test procedure of a CSV log (run directories name their own)",
+        metavar="KIND",
+        help="test procedure of a CSV log (run directories name their own): "
+        + ", ".join(sorted(KIND_CRITERIA)),
     )
     p.add_argument(
         "--t-event", type=float, default=None, help="steer onset [s] of a CSV log (else detected)"
