@@ -222,3 +222,16 @@ def test_programme_and_repeatability_experiments_smoke(tmp_path, capsys):
     rep = json.loads((tmp_path / "seed001_repeatability.json").read_text())
     verdicts = {c["verdict"] for p in rep["procedures"].values() for c in p["criteria"].values()}
     assert verdicts <= {"both", "robot only", "human only", "neither"}
+
+
+@pytest.mark.slow
+def test_cli_estimate_fills_sideslip_and_forces_from_the_ukf(ramp, tmp_path):
+    p = tmp_path / "novy.csv"
+    _write_csv(p, _cols(ramp, drop=("vy",)))
+    out = tmp_path / "out"
+    args = ["criteria", str(p), "--kind", "ramp_steer", "--out", str(out), "--estimate"]
+    assert main(args) == 0
+    doc = json.loads((out / "criteria.json").read_text())
+    assert "estimated by the UKF" in doc["runs"][0]["notes"][0]
+    c = doc["runs"][0]["criteria"]["cornering_stiffness"]
+    assert c["C_front"]["value"] is not None and np.isfinite(c["C_front"]["value"])
