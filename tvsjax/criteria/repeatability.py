@@ -3,7 +3,8 @@
 For every procedure, every car variant and every driver (`human.DriverErrors`), `n_repeat`
 runs are simulated in ONE batch (independent driver errors per run, `human.perturb`), each
 trace becomes a log with sensor noise (`channels.add_sensor_noise`), and the procedure's
-criteria are computed batched (`evaluate.criteria_of` under vmap). Per criterion and driver:
+criteria are computed batched (`evaluate.criteria_of` under vmap; event times detected
+from the logged signals, as in a real test). Per criterion and driver:
 mean and standard deviation per variant, the spread relative to the variant difference, and
 Welch's t-test between the two variants; a criterion "separates" the variants with a driver
 when p < `alpha` (0.05 by default, two-sided). The verdict per criterion: "both", "robot only",
@@ -121,10 +122,9 @@ def study(
             lg = ch.from_trace(tr, t_end=float(ms[j].duration))
             logs.append(ch.add_sensor_noise(lg, jax.random.fold_in(key, 100000 + j)))
         batch = ch.pad(logs)
-        te = jax.numpy.asarray([float(ms[j].t_event) for j in idx])
-        vals = jax.jit(jax.vmap(lambda lg, t_e, kind=kind: criteria_of(lg, kind, car, t_e)))(
-            batch, te
-        )
+        # event times are detected from the logged signals (steering or deceleration onset),
+        # as in a real test: the human's onset differs from the nominal manoeuvre's
+        vals = jax.jit(jax.vmap(lambda lg, kind=kind: criteria_of(lg, kind, car)))(batch)
         crit_out = {}
         for crit, keyname in HEADLINE.get(kind, []):
             x = np.asarray(vals[crit][keyname])
