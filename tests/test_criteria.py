@@ -346,3 +346,33 @@ def test_batched_criteria_equal_single_runs(ramp_log):
     for crit in one:
         for key in one[crit]:
             np.testing.assert_allclose(out[crit][key][1], one[crit][key], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_per22_passive_ramp_steer_against_tire_model_closed_form():
+    """The PER22 plant without torque vectoring (equal split): axle stiffness from the trace
+    against 2·R'(0)·C(F_z,static) of the tire model (TVS_SPEC 4), and K against the closed form
+    with those stiffnesses (load transfer and aero make both approximate: 8 %, 0.3 deg/g)."""
+    import sys
+
+    sys.path.insert(0, "experiments")
+    from seed001_programme import closed_form_K
+
+    from tvsjax import criteria as C
+    from tvsjax import simulate as sim
+    from tvsjax.controller import Allocation
+
+    m = man.ramp_steer(15.0, rate_deg_s=20.0, t_start=1.0, duration=6.0)
+    res = sim.simulate_batch(
+        sim.stack_scenarios([sim.Scenario.default(m)]),
+        sim.SimConfig(duration=6.0, allocation=Allocation.EQUAL),
+    )
+    tr = jax.tree.map(lambda a: np.asarray(a[0]), res.trace)
+    out = C.evaluate(C.from_trace(tr), "ramp_steer", C.Car.from_plant(), t_event=1.0)
+    ref = closed_form_K()
+    cs = out["cornering_stiffness"]
+    np.testing.assert_allclose(cs["C_front"], ref["C_front"], rtol=0.08)
+    np.testing.assert_allclose(cs["C_rear"], ref["C_rear"], rtol=0.08)
+    np.testing.assert_allclose(
+        out["understeer_gradient"]["K_deg_per_g"], ref["K_deg_per_g"], atol=0.3
+    )
