@@ -32,6 +32,7 @@ _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax.cli.tune",
     "tvsjax.cli.export",
     "tvsjax.cli.sweep",
+    "tvsjax.cli.criteria",
 )
 
 
