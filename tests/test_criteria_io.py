@@ -14,8 +14,8 @@ import pytest
 from test_criteria import CAR, bicycle  # noqa: E402  (the linear single-track reference)
 
 from tvsjax import manoeuvres as man
-from tvsjax.app.simulate_run import timeseries_csv
 from tvsjax._errors import UserError
+from tvsjax.app.simulate_run import timeseries_csv
 from tvsjax.cli import main
 from tvsjax.criteria import channels as ch
 from tvsjax.criteria import human
