@@ -124,6 +124,7 @@ from tvsjax._errors import UserError
 from tvsjax._numerics import safe_sqrt, smooth_abs
 from tvsjax.kinematics import V_REG, Geometry
 from tvsjax.steering import SteeringParams, wheel_steer
+from tvsjax.surface import Surface, road_scales
 from tvsjax.tire import TireParams, tire_forces
 
 # --- motor RPM curve (TVS_SPEC 7) -------------------------------------------------------------
@@ -231,6 +232,10 @@ class PlantParams(eqx.Module):
 
     Sub-models: `geometry` (`Geometry`), `tire` (`TireParams`), `steering` (`SteeringParams`),
     the plant's own copies. Static: `n_substeps`, the number of integrator substeps per `step`.
+
+    `surface` (`tvsjax.surface.Surface` or None): road surface under each wheel (friction and
+    stiffness scale, per wheel and by ground position); it multiplies `mu_road`. None (default)
+    is the plant without a surface model, i.e. dry asphalt, stiffness scale 1.
     """
 
     mass: Array
@@ -262,6 +267,7 @@ class PlantParams(eqx.Module):
     steering: SteeringParams
     n_substeps: int = eqx.field(static=True)
     integrator: str = eqx.field(static=True)
+    surface: Surface | None = None
 
     def __init__(
         self,
@@ -295,6 +301,7 @@ class PlantParams(eqx.Module):
         steering: SteeringParams | None = None,
         n_substeps: int = 6,
         integrator: str = "ros2",
+        surface: Surface | None = None,
     ):
         loc = locals()
         for name in _SCALARS:
@@ -306,6 +313,7 @@ class PlantParams(eqx.Module):
         self.steering = SteeringParams.per22() if steering is None else steering
         self.n_substeps = int(n_substeps)
         self.integrator = str(integrator)
+        self.surface = surface
 
     def __check_init__(self):
         if self.n_substeps < 1:
@@ -576,7 +584,7 @@ class _Wheel(eqx.Module):
     t_rr: Array
 
 
-def _wheel_forces(params, fz, steer, p_brake, vx4, vy4, r4, om):
+def _wheel_forces(params, fz, steer, p_brake, vx4, vy4, r4, om, road=None):
     """Forces and resisting torques of each wheel; wheel i depends on (vx4[i], vy4[i], r4[i],
     om[i]) only, so one JVP with all-ones tangents gives every wheel's own partial derivative.
 
@@ -592,7 +600,8 @@ def _wheel_forces(params, fz, steer, p_brake, vx4, vy4, r4, om):
     den = smooth_abs(v_long, params.v_reg)
     alpha = -jnp.arctan2(v_lat, den)
     slip = (params.r_eff * om - v_long) / den
-    fx, fy = tire_forces(params.tire, fz, alpha, slip, params.mu_road)
+    mu, stiff = (params.mu_road, None) if road is None else road  # road: surface.road_scales
+    fx, fy = tire_forces(params.tire, fz, alpha, slip, mu, stiffness_scale=stiff)
     t_brake = params.brake_coef * jnp.maximum(p_brake, 0.0) * brake_fade(params, om)
     t_rr = params.c_rr * jnp.maximum(fz, 0.0) * params.r_eff * jnp.tanh(om / params.omega_rr)
     wheel = _Wheel(
@@ -656,6 +665,7 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
     px, py = p.geometry.positions()
     y0 = jnp.concatenate([jnp.stack([state.vx, state.vy, state.r]), state.omega])
     fz = wheel_loads(p, state.vx, state.ax, state.ay)
+    road = road_scales(p.surface, p.mu_road, p.geometry, state.x, state.y, state.psi)
 
     # motors: clip, lag (exact first-order discretisation), clip at the current speed
     omega_m = p.gear * state.omega
@@ -672,11 +682,11 @@ def _substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, 
 
     def forces(y):
         return _wheel_forces(
-            p, fz, steer, inputs.brake, y[0] * ones4, y[1] * ones4, y[2] * ones4, y[3:]
+            p, fz, steer, inputs.brake, y[0] * ones4, y[1] * ones4, y[2] * ones4, y[3:], road
         )[0]
 
     def forces4(vx4, vy4, r4, om):
-        return _wheel_forces(p, fz, steer, inputs.brake, vx4, vy4, r4, om)[0]
+        return _wheel_forces(p, fz, steer, inputs.brake, vx4, vy4, r4, om, road)[0]
 
     primals = (state.vx * ones4, state.vy * ones4, state.r * ones4, state.omega)
     w0, lin = jax.linearize(forces4, *primals)

@@ -267,7 +267,7 @@ class _Slip(eqx.Module):
     eta0: Array
 
 
-def _normalise(params, fz, alpha, slip, mu_road) -> _Slip:
+def _normalise(params, fz, alpha, slip, mu_road, stiffness_scale=None) -> _Slip:
     fz = jnp.asarray(fz)
     fz_pos = jnp.maximum(fz, 0.0)
     fz_n = jnp.maximum(fz, FZ_FLOOR)
@@ -275,6 +275,9 @@ def _normalise(params, fz, alpha, slip, mu_road) -> _Slip:
     mux_ = mux(params, fz) * mu_road
     muy_ = muy(params, fz) * mu_road
     c_ = cornering_stiffness(params, fz)
+    if stiffness_scale is not None:  # road surface (tvsjax.surface): scales C and k_x alike
+        kx_ = kx_ * stiffness_scale
+        c_ = c_ * stiffness_scale
     tan_a = jnp.tan(alpha)
     s_bar = kx_ * slip / (mux_ * fz_n)
     a_bar = c_ * tan_a / (muy_ * fz_n)
@@ -296,6 +299,7 @@ def tire_forces(
     alpha: ArrayLike,
     slip: ArrayLike,
     mu_road: ArrayLike = 1.0,
+    stiffness_scale: ArrayLike | None = None,
 ) -> tuple[Array, Array]:
     """Longitudinal and lateral tire force (TVS_SPEC 4, eq. 14.20–14.21), in tire axes.
 
@@ -306,11 +310,13 @@ def tire_forces(
         slip: SAE slip ratio S [-], S > 0 driving, gives F_x > 0.
         mu_road: road friction scale multiplying both μ_x and μ_y (plant: 2/3 by default in
             the vehicle model; 1 = Calspan belt). Broadcastable, e.g. one per wheel (split-μ).
+        stiffness_scale: road surface scale on both C(F_z) and k_x(F_z) (`tvsjax.surface`);
+            None (default) = 1 without an extra operation. Broadcastable like `mu_road`.
 
     All arguments broadcast together; returns `(fx, fy)` in N with the broadcast shape.
     Finite with finite gradients everywhere, including S = α = 0 and F_z <= 0.
     """
-    n = _normalise(params, fz, alpha, slip, mu_road)
+    n = _normalise(params, fz, alpha, slip, mu_road, stiffness_scale)
     k = safe_norm(n.s_bar, n.a_bar)
     excess, s = _eta_excess(n.eta0, k)
     eta = n.eta0 + excess
