@@ -1,0 +1,64 @@
+"""`tvsjax estimate-friction`: road-friction class from a log or a simulate run directory.
+
+    tvsjax estimate-friction LOG.csv|RUN_DIR --out DIR [--car per22|seed003] [--force]
+
+Runs the seed-003 estimator (`tvsjax.estimation.friction`: normalised cornering stiffness C₀ by
+RLS with steering-rate forgetting, classified with hysteresis) on each log and writes into DIR
+`estimate/<name>.csv`, `summary.json` and `figures/<name>.png` (`tvsjax.estimation.
+friction_logs`). Logs need the channels t, ay, r, vx and delta or steer_wheel (SI units).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+CARS = ("per22", "seed003")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "estimate-friction",
+        help="estimate the road friction class from a CSV log or a simulate run directory",
+        description="Estimate the road's normalised cornering stiffness C0 and friction class "
+        "(seed 003: RLS with steering-rate forgetting, excitation and linearity gates, "
+        "classification with hysteresis) from a CSV log (channels t [s], ay [m/s^2], r "
+        "[rad/s], vx [m/s], delta or steer_wheel [rad]) or from every time series of a "
+        "'tvsjax simulate' run directory. Writes DIR/estimate/<name>.csv (the estimate "
+        "trace), DIR/summary.json (class, C0, validity, status counts) and "
+        "DIR/figures/<name>.png. A log without enough excitation gets the class 'not enough "
+        "excitation', never a made-up value.",
+    )
+    p.add_argument("source", type=Path, metavar="LOG.csv|RUN_DIR")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument(
+        "--car",
+        choices=CARS,
+        default="per22",
+        help="the car that made the log (its geometry, inertia, tire and steering model; "
+        "default per22)",
+    )
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out")
+    p.set_defaults(func=_estimate)
+
+
+def _estimate(args) -> int:
+    from tvsjax import dynamics
+    from tvsjax._version import __version__
+    from tvsjax.estimation import friction, friction_logs
+
+    friction_logs.check_out_dir(args.out, args.force)
+    logs = friction_logs.find_logs(args.source)
+    plant = friction.seed003_vehicle() if args.car == "seed003" else dynamics.PlantParams.per22()
+    params = friction.FrictionEstimatorParams.from_plant(plant)
+    results = friction_logs.run_logs(logs, params, plant.steering)
+    meta = {"tvsjax_version": __version__, "source": str(args.source), "car": args.car}
+    friction_logs.write_report(args.out, results, params, meta, force=args.force,
+                               figures=not args.no_figures)  # fmt: skip
+    for name, _, _, s in results:
+        print(
+            f"{name}: {s['class']} (C0 = {s['c0_final']:.2f} 1/rad, friction scale "
+            f"{s['mu_est_final']:.2f}, updating {100 * s['updating_share']:.0f} % of samples)"
+        )
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,1 @@
+"""State and parameter estimators that run on the car's own sensor signals."""

@@ -1,0 +1,221 @@
+"""Friction estimation on recorded data: CSV logs, `tvsjax simulate` run directories, reports.
+
+The library side of `tvsjax estimate-friction` (the CLI only parses and prints).
+
+A log is a CSV file with a header line of channel names and one row per sample:
+
+- `t` [s] time, strictly increasing;
+- `ay` [m/s²] lateral acceleration at the CoG (body y, > 0 to the right);
+- `r` [rad/s] yaw rate (> 0 right turn);
+- `vx` [m/s] forward speed;
+- `delta` [rad] mean front road-wheel angle (> 0 steers right), or `steer_wheel` [rad]
+  steering-wheel angle, converted with the car's steering model (TVS_SPEC 2).
+
+Other columns are ignored; this is the column set of `timeseries/<name>.csv` in a `tvsjax
+simulate` run directory (written by `tvsjax._cli_simulate.timeseries_csv`). Non-finite values
+are kept: the estimator skips those samples and flags them `BAD_SAMPLE`.
+
+Outputs of `write_report` (assembled in a temporary directory, renamed into place at the end):
+`estimate/<name>.csv` (t and every `friction.EstimatorOutput` field), `summary.json` (per log
+its final class, C₀, validity, status counts), `figures/<name>.png`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from tvsjax._errors import UserError
+
+REQUIRED = ("t", "ay", "r", "vx")
+"""Channels every log needs; plus `delta` or `steer_wheel`."""
+
+
+def load_log(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a CSV log; returns {channel: float array (n,)} for t, ay, r, vx, delta.
+
+    Raises `UserError` for a missing file, a missing channel (naming it and the channels that
+    are there), fewer than 2 rows, unparsable numbers or a time column that is not strictly
+    increasing."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{path}: log file not found") from None
+    lines = text.splitlines()
+    if not lines:
+        raise UserError(f"{path}: empty file; expected a CSV header with {list(REQUIRED)} "
+                        "and delta or steer_wheel")  # fmt: skip
+    names = [c.strip() for c in lines[0].lstrip("#").split(",")]
+    missing = [c for c in REQUIRED if c not in names]
+    if "delta" not in names and "steer_wheel" not in names:
+        missing.append("delta (or steer_wheel)")
+    if missing:
+        raise UserError(f"{path}: missing channel(s) {missing}; the log has {names}. Needed: "
+                        "t [s], ay [m/s^2], r [rad/s], vx [m/s], delta [rad] (or "
+                        "steer_wheel [rad])")  # fmt: skip
+    try:
+        data = np.loadtxt(io.StringIO("\n".join(lines[1:])), delimiter=",", ndmin=2)
+    except ValueError as exc:
+        raise UserError(f"{path}: cannot parse the numbers ({exc})") from None
+    if data.shape[0] < 2 or data.shape[1] != len(names):
+        raise UserError(f"{path}: need at least 2 rows of {len(names)} values, got shape "
+                        f"{data.shape}")  # fmt: skip
+    cols = {n: data[:, i] for i, n in enumerate(names)}
+    t = cols["t"]
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        k = int(np.argmax(~np.isfinite(t[1:]) | (np.diff(t) <= 0))) + 1
+        raise UserError(f"{path}: channel t must be finite and strictly increasing; row {k + 1} "
+                        f"has t = {t[k]} after {t[k - 1]}")  # fmt: skip
+    out = {c: cols[c] for c in REQUIRED}
+    if "delta" in cols:
+        out["delta"] = cols["delta"]
+    else:
+        out["steer_wheel"] = cols["steer_wheel"]
+    return out
+
+
+def road_wheel_angle(log: dict[str, np.ndarray], steering) -> np.ndarray:
+    """Mean front road-wheel angle [rad]: `delta` if logged, else from `steer_wheel` through
+    `steering` (`SteeringParams`, TVS_SPEC 2), with the static toe removed."""
+    if "delta" in log:
+        return np.asarray(log["delta"], float)
+    from tvsjax.steering import tire_angles
+
+    tl, tr = tire_angles(steering, np.asarray(log["steer_wheel"], float))
+    tl0, tr0 = tire_angles(steering, 0.0)
+    return np.asarray(0.5 * (tl + tr) - 0.5 * (tl0 + tr0))
+
+
+def find_logs(source: str | os.PathLike) -> list[tuple[str, Path]]:
+    """(name, path) of the logs in `source`: a CSV file, or a `tvsjax simulate` run
+    directory (its `timeseries/*.csv`, baseline runs as `baseline/<name>`)."""
+    src = Path(source)
+    if src.is_file():
+        return [(src.stem, src)]
+    if src.is_dir():
+        ts = src / "timeseries"
+        if not ts.is_dir():
+            raise UserError(f"{src}: not a tvsjax simulate run directory (no timeseries/); pass "
+                            "a CSV log or a run directory written with time series")  # fmt: skip
+        logs = [(p.stem, p) for p in sorted(ts.glob("*.csv"))]
+        logs += [(f"baseline/{p.stem}", p) for p in sorted((ts / "baseline").glob("*.csv"))]
+        if not logs:
+            raise UserError(f"{ts}: no CSV time series in the run directory")
+        return logs
+    raise UserError(f"{src}: no such file or directory")
+
+
+def run_logs(logs: Sequence[tuple[str, Path]], params, steering):
+    """Estimate on each log; returns [(name, t, EstimatorOutput as NumPy, summary dict)]."""
+    import jax
+
+    from tvsjax.estimation import friction as fr
+
+    est = jax.jit(fr.estimate)
+    results = []
+    for name, path in logs:
+        log = load_log(path)
+        delta = road_wheel_angle(log, steering)
+        _, out = est(params, log["t"], log["ay"], log["r"], log["vx"], delta)
+        out = jax.tree.map(np.asarray, out)
+        s = fr.summarise(params, out)
+        if s["first_valid_index"] is not None:
+            s["first_valid_time_s"] = float(log["t"][s["first_valid_index"]])
+        s["status_counts"] = {f.name: int(np.sum((out.status & int(f)) != 0))
+                              for f in fr.Status if f.value}  # fmt: skip
+        s["samples"] = int(log["t"].size)
+        s["source"] = str(path)
+        results.append((name, log["t"], out, s))
+    return results
+
+
+def estimate_csv(t: np.ndarray, out) -> str:
+    """CSV text of one run's estimate: t and every `EstimatorOutput` field."""
+    import dataclasses
+
+    names = ["t"] + [f.name for f in dataclasses.fields(out)]
+    cols = [t] + [np.asarray(getattr(out, n), float) for n in names[1:]]
+    buf = io.StringIO()
+    np.savetxt(buf, np.column_stack(cols), fmt="%.7g", delimiter=",", header=",".join(names),
+               comments="")  # fmt: skip
+    return buf.getvalue()
+
+
+def figure(name: str, t: np.ndarray, out, params):
+    """C₀ estimate, friction class and gate against time (`matplotlib.figure.Figure`)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 7), constrained_layout=True)
+    ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
+    ax1.plot(t, out.c0, label="C0 estimate")
+    for c, n in zip(np.asarray(params.class_c0), params.class_names, strict=True):
+        ax1.axhline(c, lw=0.7, ls="--", color="0.5")
+        ax1.annotate(n, (t[0], c), fontsize=7, va="bottom")
+    ax1.set(ylabel="C0 [1/rad]", yscale="log", title=f"{name}: friction estimate")
+    ax2.step(t, out.class_index, where="post", label="class (−1: not enough excitation)")
+    ax2.set(ylabel="class", yticks=range(-1, len(params.class_names)),
+            yticklabels=["none", *params.class_names])  # fmt: skip
+    ax3.plot(t, out.gate, label="update gate")
+    ax3.plot(t, out.lam, label="forgetting factor")
+    ax3.set(xlabel="t [s]", ylim=(-0.05, 1.05))
+    ax3.legend(fontsize=8)
+    return fig
+
+
+def check_out_dir(out: Path, force: bool) -> None:
+    """Refuse an `out` that is a file, or a non-empty directory unless `force`."""
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise UserError(f"--out {out}: exists and is not a directory")
+        if any(out.iterdir()) and not force:
+            raise UserError(f"--out {out}: directory exists and is not empty; choose another or "
+                            "pass --force to replace it")  # fmt: skip
+
+
+def write_report(out: str | os.PathLike, results, params, meta: dict, *, force: bool = False,
+                 figures: bool = True) -> Path:  # fmt: skip
+    """Write the estimate CSVs, summary.json and figures of `run_logs` results into `out`,
+    assembled in a temporary directory and renamed into place (nothing partial is left)."""
+    from tvsjax._io import save_figure, write_json, write_text
+
+    out = Path(out)
+    check_out_dir(out, force)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())
+        for name, t, o, _ in results:
+            write_text(tmp / "estimate" / f"{name}.csv", estimate_csv(t, o))
+            if figures:
+                (tmp / "figures" / name).parent.mkdir(parents=True, exist_ok=True)
+                save_figure(figure(name, t, o, params), tmp / "figures" / f"{name}.png")
+        write_json(tmp / "summary.json", {
+            **meta,
+            "classes": dict(zip(params.class_names, np.asarray(params.class_c0).tolist(),
+                                strict=True)),
+            "class_mu": dict(zip(params.class_names, np.asarray(params.class_mu).tolist(),
+                                 strict=True)),
+            "runs": {name: s for name, _, _, s in results},
+        })  # fmt: skip
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            shutil.rmtree(tmp)
+        raise
+    return out
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
