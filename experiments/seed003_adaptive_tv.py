@@ -19,8 +19,10 @@ ceiling r_max(V) (`adaptive.adapt_controller`).
 
 Printed table and `--out/summary.json`: peak |β| [deg], spun (|β| > 0.5 rad or |r| > 4 rad/s),
 yaw tracking RMS |r − r_ref| [rad/s] (each controller against its own reference), RMS and peak
-lateral path offset [m], time to the finish line [s] (inf: not reached), the friction scale the
-controller used at the end and the estimator's final class. Figure `--out/adaptive_tv.png`.
+lateral path offset [m], time to the finish line [s] (DNF: not reached), the friction scale the
+controller used at the end, the adaptation delay [s] (from the CoG reaching the surface change
+to the controller's friction scale first falling to <= 0.7) and the estimator's final class.
+Figure `--out/adaptive_tv.png`.
 
     python3 experiments/seed003_adaptive_tv.py --out runs/adaptive
     python3 experiments/seed003_adaptive_tv.py --out /tmp/atv --smoke   # 1 course, 2 rows, 2 s
@@ -68,14 +70,14 @@ def courses(smoke: bool) -> dict[str, dict]:
         "mu_step": dict(
             manoeuvre=man.make(duration=18.0, v0=15.0, path=step_path, speed=((0.0,), (15.0,))),
             surface=srf.Surface.mu_step("dry", "packed_snow", x_step=100.0),
-            x_finish=240.0, duration=18.0, path=step_path,
+            x_finish=240.0, duration=18.0, path=step_path, x_change=100.0,
         ),
         "split_mu": dict(
             manoeuvre=man.make(duration=14.0, v0=12.0, path=split_path,
                                speed=((0.0,), (12.0,)),
                                pedal=((0.0, 7.5), (0.0, 1.0), (0.0, 1.0))),
             surface=srf.Surface.split("packed_snow", "dry"),
-            x_finish=200.0, duration=14.0, path=split_path,
+            x_finish=200.0, duration=14.0, path=split_path, x_change=0.0,
         ),
     }  # fmt: skip
     if smoke:
@@ -116,6 +118,11 @@ def main(argv=None) -> int:
             k = jax.device_get(adaptive.kpis(r, x_finish=c["x_finish"]))
             off = _offset(c["path"], r["x"], r["y"])
             cls = int(r["est_class_index"][-1])
+            # adaptation delay: from the CoG reaching the surface change to the controller's
+            # friction scale first falling below 0.7
+            t_change = float(r["t"][np.argmax(r["x"] >= c["x_change"])])
+            low = (r["t"] >= t_change) & (r["mu_used"] <= 0.7)
+            delay = float(r["t"][np.argmax(low)] - t_change) if low.any() else None
             results.append(dict(
                 course=cname, controller=label, beta_peak_deg=math.degrees(float(k["beta_peak"])),
                 spun=bool(k["spun"]), yaw_rms=float(k["yaw_rms"]),
@@ -124,6 +131,7 @@ def main(argv=None) -> int:
                 mu_used_final=float(r["mu_used"][-1]),
                 est_class_final=est.class_names[cls] if cls >= 0 else "not enough excitation",
                 c0_final=float(r["est_c0"][-1]), finite=bool(np.all(r["finite"])),
+                adapt_delay_s=delay,
             ))  # fmt: skip
             traces[(cname, label)] = r
     wall = time.perf_counter() - t0
@@ -133,18 +141,23 @@ def main(argv=None) -> int:
     write_json(os.path.join(args.out, "summary.json"),
                dict(smoke=args.smoke, results=results, wall_s=wall))  # fmt: skip
     print(f"{'course':9s} {'controller':20s} {'beta_pk':>7s} {'spun':>5s} {'yaw_rms':>7s} "
-          f"{'off_rms':>7s} {'off_pk':>6s} {'time':>6s} {'mu_end':>6s} {'class':12s}")  # fmt: skip
+          f"{'off_rms':>7s} {'off_pk':>6s} {'time':>6s} {'mu_end':>6s} {'delay':>6s} "
+          f"{'class':12s}")  # fmt: skip
     for m in results:
         print(f"{m['course']:9s} {m['controller']:20s} {m['beta_peak_deg']:7.2f} "
               f"{str(m['spun']):>5s} {m['yaw_rms']:7.3f} {m['offset_rms']:7.3f} "
               f"{m['offset_peak']:6.2f} {_t(m['time_s'])} {m['mu_used_final']:6.2f} "
-              f"{m['est_class_final']}")  # fmt: skip
+              f"{_d(m['adapt_delay_s'])} {m['est_class_final']}")  # fmt: skip
     print(f"wrote {args.out} ({len(results)} runs, {wall:.1f} s incl. compile)")
     return 0
 
 
 def _t(v) -> str:
     return "   DNF" if v is None else f"{v:6.2f}"
+
+
+def _d(v) -> str:
+    return "     -" if v is None else f"{v:6.2f}"
 
 
 def _figure(cs, rows, traces):

@@ -235,10 +235,12 @@ def main(argv=None) -> int:
 
     print(f"t_conv: time from the start of the mild sine (2 s) after which the estimate stays "
           f"within +-{100 * BAND:.0f} % of C0 ref until t = {t_earnest} s (the steering 'in "
-          f"earnest'); err<E: mean error over the 3 s before it; err_end: over the last 25 %; "
-          f"acc: share of valid samples in the right class")  # fmt: skip
+          f"earnest'); valid@: time the estimate became valid (enough excitation); err<E: mean "
+          f"error over the 3 s before t_earnest; err_end: over the last 25 %; acc: share of "
+          f"valid samples in the right class (wet asphalt's right class is dry)")  # fmt: skip
     hdr = (f"{'car':8s} {'surface':12s} {'prog':7s} {'C0 ref':>7s} {'Cf0':>6s} {'Cr0':>6s} "
-           f"{'C0 end':>7s} {'t_conv':>6s} {'err<E%':>6s} {'err_end%':>8s} {'acc':>5s} "
+           f"{'C0 end':>7s} {'valid@':>6s} {'t_conv':>6s} {'err<E%':>6s} {'err_end%':>8s} "
+           f"{'acc':>5s} "
            f"{'ay_pk':>5s} final")  # fmt: skip
     print(hdr)
     fmt = lambda v, f, w: " " * (w - 1) + "-" if v is None else format(v, f)  # noqa: E731
@@ -246,6 +248,7 @@ def main(argv=None) -> int:
         eb = None if m["rel_error_before_earnest"] is None else 100 * m["rel_error_before_earnest"]
         print(f"{m['car']:8s} {m['surface']:12s} {m['programme']:7s} {m['c0_ref']:7.2f} "
               f"{m['c0_front_true']:6.2f} {m['c0_rear_true']:6.2f} {m['c0_final']:7.2f} "
+              f"{fmt(m['first_valid_s'], '6.2f', 6)} "
               f"{fmt(m['convergence_time_s'], '6.2f', 6)} {fmt(eb, '6.1f', 6)} "
               f"{100 * m['steady_rel_error']:8.1f} {m['accuracy']:5.2f} "
               f"{m['ay_peak']:5.2f} {m['final_class']}")  # fmt: skip
@@ -280,7 +283,7 @@ def _scatter_figure(car, rows):
         phis = np.concatenate([r[5][r[7] > 0.5] for r in rows if r[0] == s])
         ys = np.concatenate([r[6][r[7] > 0.5] for r in rows if r[0] == s])
         ax.scatter(np.rad2deg(np.abs(phis)), np.abs(ys), s=3, color=f"C{k}", label=s)
-    ax.set(title=f"{car}: normalised force difference vs slip difference (updating samples)",
+    ax.set(title=f"{car}: force vs slip difference (updating samples)",
            xlabel="|α_f − α_r| [deg]", ylabel="|μ_f − μ_r| [-]")  # fmt: skip
     ax.legend()
     return fig

@@ -155,6 +155,13 @@ def test_bad_signals_never_nan(x64):
         "nan": (t, np.where(np.arange(n) % 7 == 3, np.nan, 0.2 * wig), 0.01 * wig,
                 np.full(n, V), 0.002 * wig),
     }  # fmt: skip
+
+    @eqx.filter_jit
+    @eqx.filter_grad
+    def grad(q, sig):
+        _, o = fr.estimate(q, *sig)
+        return jnp.sum(o.c0) + jnp.sum(o.mu_scale) + jnp.sum(o.gate)
+
     for name, sig in cases.items():
         _, out = EST(p, *sig)
         for leaf in jax.tree.leaves(out):
@@ -170,12 +177,7 @@ def test_bad_signals_never_nan(x64):
             assert s["class"] == "not enough excitation" and not s["valid"]
         if name == "nan":
             assert np.all((st[3::7] & fr.Status.BAD_SAMPLE) != 0)
-
-        def loss(q, sig=sig):
-            _, o = EST(q, *sig)
-            return jnp.sum(o.c0) + jnp.sum(o.mu_scale) + jnp.sum(o.gate)
-
-        grads = eqx.filter_grad(loss)(p)
+        grads = grad(p, tuple(jnp.asarray(a) for a in sig))
         for leaf in jax.tree.leaves(grads):
             assert np.all(np.isfinite(np.asarray(leaf))), name
 
@@ -215,7 +217,7 @@ def test_drive_yaw_moment_is_removed(x64):
     _, a = EST(p, t, ay, r, vx, delta)
     # the slip difference must stay that of the lateral forces: only ṙ changes, φ as before
     _, b = EST(p, t, ay, r2, vx, delta2, mz_long=extra)
-    np.testing.assert_allclose(b.y, a.y, atol=1e-9)
+    np.testing.assert_allclose(b.y[1:], a.y[1:], atol=1e-9)  # sample 0 only primes ṙ
     np.testing.assert_allclose(b.c0, a.c0, rtol=1e-9)
 
 
@@ -258,7 +260,8 @@ def test_cli_estimate_friction(tmp_path, capsys):
     lf, lr, k2 = float(geo.lf), float(geo.lr), float(est.k2)
     n, v, th = 300, 15.0, 9.0
     phi = 4e-3 * np.sin(2 * np.pi * np.arange(n) / 60.0)
-    rdot = th * phi * G * lf * lr / (k2 * (lf + lr))
+    g_eff = G + float(est.aero) * v**2  # PER22's downforce enters the normalisation (eq 18)
+    rdot = th * phi * g_eff * lf * lr / (k2 * (lf + lr))
     rdot[0] = 0
     r = np.cumsum(rdot * 0.015)
     delta = phi + (lf + lr) * r / v
@@ -277,7 +280,7 @@ def test_cli_estimate_friction(tmp_path, capsys):
     assert "snow: packed_snow" in printed and "straight: not enough excitation" in printed
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"]["snow"]["class"] == "packed_snow"
-    assert abs(s["runs"]["snow"]["c0_final"] - th) < 1e-3 * th
+    assert abs(s["runs"]["snow"]["c0_final"] - th) < 1e-3 * th  # float32 CLI
     assert s["runs"]["straight"]["status_counts"]["NOT_EXCITED"] == n
     for name in ("snow", "straight"):
         assert (out / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"

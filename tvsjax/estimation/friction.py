@@ -61,10 +61,10 @@ no covariance wind-up); the ramps keep the estimator differentiable in its thres
 
 Classification: the classes' nominal C₀ (`class_c0`, ascending) with boundaries at the geometric
 means of neighbours; the class changes only when $\hat\theta$ passes a boundary by the
-relative hysteresis `hysteresis`. Before the estimate is valid (the covariance has fallen below
-`p_valid` once: enough excitation seen) the class is −1 and the status says NOT_EXCITED; the
-friction estimate is then the prior `mu_prior`. The continuous friction scale
-$s_\mu(\hat\theta)$ interpolates `class_mu` over log `class_c0`.
+relative hysteresis `hysteresis`. Before the estimate is valid (the accumulated excitation
+$\sum w\phi^2$, without forgetting, has reached `excitation_valid` once) the class is −1 and
+the status says NOT_EXCITED; the friction estimate is then the prior `mu_prior`. The
+continuous friction scale $s_\mu(\hat\theta)$ interpolates `class_mu` over log `class_c0`.
 
 Never NaN: bad samples (non-finite values, dt <= 0) are skipped and flagged; divisions are by
 quantities bounded away from zero; gradients are finite at v = 0, φ = 0, r = 0.
@@ -116,7 +116,8 @@ class FrictionEstimatorParams(eqx.Module):
     Correction (Fig. 5): `eta_ay` (n,) knots of |a_y| [m/s²], `eta_f`, `eta_r` (n,) [-].
     RLS: `lambda_min`, `lambda_max` [-] forgetting bounds, `rate_ref` [rad/s] road-wheel steer
     rate of full forgetting; `theta0` [1/rad] prior C₀, `p0` initial covariance [rad²],
-    `p_max` cap, `p_valid` covariance below which the estimate becomes valid; `c0_min`,
+    `p_max` cap, `excitation_valid` [rad²] accumulated Σw·φ² at which the estimate becomes
+    valid (not P: under forgetting P measures the memory, not the data seen); `c0_min`,
     `c0_max` [1/rad] clip. Gates: `phi_min` [rad], `lin_frac` [-], `mu_dry` [-] the car's peak
     friction on dry road, `v_min` [m/s], `gate_width` [-] relative ramp width. `filter_tau` [s]
     first-order low-pass on y and φ (0 = none). Classes: `class_c0` (K,) [1/rad] ascending,
@@ -138,7 +139,7 @@ class FrictionEstimatorParams(eqx.Module):
     theta0: Array
     p0: Array
     p_max: Array
-    p_valid: Array
+    excitation_valid: Array
     c0_min: Array
     c0_max: Array
     phi_min: Array
@@ -172,8 +173,10 @@ class FrictionEstimatorParams(eqx.Module):
         table is `c0_dry` × each surface's stiffness scale (`tvsjax.surface.PRESETS`), sorted.
 
         Defaults of the tunables are [ASSUMED] (the seed gives none): λ ∈ [0.95, 0.995], full
-        forgetting at 0.3 rad/s road-wheel rate, φ_min = 1 mrad, linear range to half the
-        friction, v_min = 3 m/s, 25 % ramps, no filter, hysteresis 10 %."""
+        forgetting at 0.3 rad/s road-wheel rate, φ_min = 1 mrad, linear range up to 30 % of
+        the friction (the Radt curve's secant slope is already 15 % below its origin slope
+        there, TVS_SPEC 4), valid after Σw·φ² = 2e−4 rad² (≈ 20 samples at |φ| = 3 mrad),
+        v_min = 3 m/s, 25 % ramps, no filter, hysteresis 10 %."""
         for name, v in (("lf", lf), ("lr", lr), ("k2", k2), ("c0_dry", c0_dry),
                         ("mu_dry", mu_dry), ("g", g)):  # fmt: skip
             if not (math.isfinite(v) and v > 0):
@@ -186,8 +189,8 @@ class FrictionEstimatorParams(eqx.Module):
             lf=lf, lr=lr, k2=k2, g=g, aero=aero,
             eta_ay=[0.0, 30.0], eta_f=[1.0, 1.0], eta_r=[1.0, 1.0],
             lambda_min=0.95, lambda_max=0.995, rate_ref=0.3,
-            theta0=c0_dry, p0=1e6, p_max=1e6, p_valid=2e4, c0_min=0.2, c0_max=200.0,
-            phi_min=1e-3, lin_frac=0.5, mu_dry=mu_dry, v_min=3.0, gate_width=0.25,
+            theta0=c0_dry, p0=1e6, p_max=1e6, excitation_valid=2e-4, c0_min=0.2, c0_max=200.0,
+            phi_min=1e-3, lin_frac=0.3, mu_dry=mu_dry, v_min=3.0, gate_width=0.25,
             filter_tau=0.0,
             class_c0=[p[0] for p in pairs], class_mu=[p[1] for p in pairs],
             hysteresis=0.1, mu_prior=1.0,
@@ -238,7 +241,7 @@ class FrictionEstimatorParams(eqx.Module):
         if not (0 < v("lambda_min") <= v("lambda_max") <= 1):
             raise UserError("friction estimator: need 0 < lambda_min <= lambda_max <= 1, got "
                             f"{v('lambda_min')}, {v('lambda_max')}")  # fmt: skip
-        for name in ("rate_ref", "p0", "p_max", "p_valid", "c0_min", "phi_min", "lin_frac",
+        for name in ("rate_ref", "p0", "p_max", "excitation_valid", "c0_min", "phi_min", "lin_frac",
                      "mu_dry", "v_min", "gate_width", "k2", "lf", "lr", "g"):  # fmt: skip
             if not np.all(v(name) > 0) or not np.all(np.isfinite(v(name))):
                 raise UserError(f"friction estimator: {name} must be > 0, got {v(name)}")
@@ -290,6 +293,7 @@ class EstimatorState(eqx.Module):
     y_f: Array  # filtered regression output
     phi_f: Array  # filtered regressor [rad]
     have_prev: Array  # 1 when r_prev/delta_prev hold a good sample
+    excitation: Array  # accumulated Σ gate·φ² [rad²]
     valid: Array  # 1 once enough excitation was seen (latched)
     class_index: Array  # int32 class index, −1 unknown
 
@@ -324,7 +328,7 @@ def init(params: FrictionEstimatorParams) -> EstimatorState:
     return EstimatorState(
         theta=jnp.asarray(params.theta0, z.dtype),
         p=jnp.asarray(params.p0, z.dtype),
-        r_prev=z, delta_prev=z, y_f=z, phi_f=z, have_prev=z, valid=z,
+        r_prev=z, delta_prev=z, y_f=z, phi_f=z, have_prev=z, excitation=z, valid=z,
         class_index=jnp.asarray(-1, dtype=jnp.int32),
     )  # fmt: skip
 
@@ -424,7 +428,8 @@ def step(
     theta = jnp.clip(state.theta + k * (yr - state.theta * phr), p.c0_min, p.c0_max)
     cov = jnp.minimum((state.p - k * phr * state.p) / lam_w, p.p_max)
 
-    valid = jnp.maximum(state.valid, (cov <= p.p_valid).astype(dtype))
+    excitation = state.excitation + gate * jnp.square(phr)
+    valid = jnp.maximum(state.valid, (excitation >= p.excitation_valid).astype(dtype))
     is_valid = valid > 0
     cls = jnp.where(is_valid, classify(p, theta, state.class_index), -1).astype(jnp.int32)
     mu_scale = friction_scale(p, theta)
@@ -444,6 +449,7 @@ def step(
         y_f=jnp.where(ok, y_f, state.y_f),
         phi_f=jnp.where(ok, phi_f, state.phi_f),
         have_prev=ok.astype(dtype),
+        excitation=jnp.where(ok, excitation, state.excitation),
         valid=valid,
         class_index=cls,
     )
