@@ -326,3 +326,19 @@ def test_seed003_adaptive_tv_smoke(tmp_path, capsys):
     assert [r["controller"] for r in s["results"]] == ["fixed dry", "adaptive class"]
     assert all(r["finite"] and not r["spun"] for r in s["results"])
     assert (tmp_path / "adaptive_tv.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_drive_yaw_moment_from_logged_torques():
+    """Straight wheels (delta = 0, no toe): x_i = (s_f, −s_f, s_r, −s_r), C_T2F = (29, 29, 35, 35) 1/m, m = 296 kg
+    (TVS_SPEC 1, 7), so M_x/m = (29·s_f·(T_fl − T_fr) + 35·s_r·(T_rl − T_rr))/296."""
+    from tvsjax.controller import ControllerParams
+
+    n = 3
+    tq = {"torque_fl": np.full(n, 10.0), "torque_fr": np.full(n, 4.0),
+          "torque_rl": np.full(n, 20.0), "torque_rr": np.full(n, -5.0)}  # fmt: skip
+    log = dict(t=np.arange(n) * 0.015, delta=np.zeros(n), **tq)
+    mz = fl.drive_yaw_moment(log, ControllerParams.per22())
+    expect = (29 * 0.647895 * 6.0 + 35 * 0.62102 * 25.0) / 296.0
+    np.testing.assert_allclose(mz, expect, rtol=1e-5)
+    assert np.all(fl.drive_yaw_moment(log, None) == 0.0)  # no torque vectoring
+    np.testing.assert_allclose(fl.drive_yaw_moment({**log, "mz_long": np.ones(n)}, None), 1.0)

@@ -5,7 +5,9 @@
 Runs the seed-003 estimator (`tvsjax.estimation.friction`: normalised cornering stiffness C₀ by
 RLS with steering-rate forgetting, classified with hysteresis) on each log and writes into DIR
 `estimate/<name>.csv`, `summary.json` and `figures/<name>.png` (`tvsjax.estimation.
-friction_logs`). Logs need the channels t, ay, r, vx and delta or steer_wheel (SI units).
+friction_logs`). Logs need the channels t, ay, r, vx and delta or steer_wheel (SI units);
+with PER22's motor torques (torque_fl … torque_rr, as `tvsjax simulate` writes them) the
+torque-vectoring yaw moment is taken out of the force balance.
 """
 
 from __future__ import annotations
@@ -22,9 +24,11 @@ def register(subparsers) -> None:
         description="Estimate the road's normalised cornering stiffness C0 and friction class "
         "(seed 003: RLS with steering-rate forgetting, excitation and linearity gates, "
         "classification with hysteresis) from a CSV log (channels t [s], ay [m/s^2], r "
-        "[rad/s], vx [m/s], delta or steer_wheel [rad]) or from every time series of a "
-        "'tvsjax simulate' run directory. Writes DIR/estimate/<name>.csv (the estimate "
-        "trace), DIR/summary.json (class, C0, validity, status counts) and "
+        "[rad/s], vx [m/s], delta or steer_wheel [rad]; optional mz_long [m^2/s^2] or the "
+        "motor torques torque_fl..torque_rr [N m] for the torque-vectoring yaw moment) or "
+        "from every time series of a 'tvsjax simulate' run directory. Writes "
+        "DIR/estimate/<name>.csv (the estimate trace), DIR/summary.json (class, C0, "
+        "validity, status counts) and "
         "DIR/figures/<name>.png. A log without enough excitation gets the class 'not enough "
         "excitation', never a made-up value.",
     )
@@ -43,15 +47,18 @@ def register(subparsers) -> None:
 
 
 def _estimate(args) -> int:
-    from tvsjax import dynamics
+    from tvsjax import controller, dynamics
     from tvsjax._version import __version__
     from tvsjax.estimation import friction, friction_logs
 
     friction_logs.check_out_dir(args.out, args.force)
     logs = friction_logs.find_logs(args.source)
-    plant = friction.seed003_vehicle() if args.car == "seed003" else dynamics.PlantParams.per22()
+    if args.car == "seed003":
+        plant, ctrl = friction.seed003_vehicle(), None  # no torque vectoring
+    else:
+        plant, ctrl = dynamics.PlantParams.per22(), controller.ControllerParams.per22()
     params = friction.FrictionEstimatorParams.from_plant(plant)
-    results = friction_logs.run_logs(logs, params, plant.steering)
+    results = friction_logs.run_logs(logs, params, plant.steering, ctrl)
     meta = {"tvsjax_version": __version__, "source": str(args.source), "car": args.car}
     friction_logs.write_report(args.out, results, params, meta, force=args.force,
                                figures=not args.no_figures)  # fmt: skip

@@ -11,9 +11,14 @@ A log is a CSV file with a header line of channel names and one row per sample:
 - `delta` [rad] mean front road-wheel angle (> 0 steers right), or `steer_wheel` [rad]
   steering-wheel angle, converted with the car's steering model (TVS_SPEC 2).
 
-Other columns are ignored; this is the column set of `timeseries/<name>.csv` in a `tvsjax
-simulate` run directory (written by `tvsjax._cli_simulate.timeseries_csv`). Non-finite values
-are kept: the estimator skips those samples and flags them `BAD_SAMPLE`.
+Optional: `mz_long` [m²/s²], the yaw moment of the longitudinal tire forces per unit mass, or
+the motor torques `torque_fl`, `torque_fr`, `torque_rl`, `torque_rr` [N·m] from which it is
+computed with the controller's model (`drive_yaw_moment`). A torque-vectoring car makes a yaw
+moment the seed's eq 18 does not know about: without it C₀ comes out far too low (PER22 with TV
+on a dry-road sine steer reads as packed snow). Other columns are ignored; this is the column
+set of `timeseries/<name>.csv` in a `tvsjax simulate` run directory (written by
+`tvsjax._cli_simulate.timeseries_csv`). Non-finite values are kept: the estimator skips those
+samples and flags them `BAD_SAMPLE`.
 
 Outputs of `write_report` (assembled in a temporary directory, renamed into place at the end):
 `estimate/<name>.csv` (t and every `friction.EstimatorOutput` field), `summary.json` (per log
@@ -36,6 +41,8 @@ from tvsjax._errors import UserError
 
 REQUIRED = ("t", "ay", "r", "vx")
 """Channels every log needs; plus `delta` or `steer_wheel`."""
+TORQUES = ("torque_fl", "torque_fr", "torque_rl", "torque_rr")
+"""Motor torque channels [N·m] (FL, FR, RL, RR) of a `tvsjax simulate` time series."""
 
 
 def load_log(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -75,10 +82,9 @@ def load_log(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise UserError(f"{path}: channel t must be finite and strictly increasing; row {k + 1} "
                         f"has t = {t[k]} after {t[k - 1]}")  # fmt: skip
     out = {c: cols[c] for c in REQUIRED}
-    if "delta" in cols:
-        out["delta"] = cols["delta"]
-    else:
-        out["steer_wheel"] = cols["steer_wheel"]
+    for c in ("delta", "steer_wheel", "mz_long", *TORQUES):
+        if c in cols:
+            out[c] = cols[c]
     return out
 
 
@@ -92,6 +98,30 @@ def road_wheel_angle(log: dict[str, np.ndarray], steering) -> np.ndarray:
     tl, tr = tire_angles(steering, np.asarray(log["steer_wheel"], float))
     tl0, tr0 = tire_angles(steering, 0.0)
     return np.asarray(0.5 * (tl + tr) - 0.5 * (tl0 + tr0))
+
+
+def drive_yaw_moment(log: dict[str, np.ndarray], controller) -> np.ndarray:
+    """Yaw moment of the drive forces per unit mass [m²/s²]: `mz_long` if logged, else
+    Σ x_i·C_T2F,i·T_i / m from the motor torques with the controller's moment arms, tire angles
+    and mass (`controller.ControllerParams`, TVS_SPEC 7), else zeros (no torque vectoring)."""
+    n = log["t"].size
+    if "mz_long" in log:
+        return np.asarray(log["mz_long"], float)
+    if controller is None or not all(c in log for c in TORQUES):
+        return np.zeros(n)
+    from tvsjax.controller import moment_arms
+    from tvsjax.steering import tire_angles
+
+    if "steer_wheel" in log:
+        tl, tr = tire_angles(controller.steering, np.asarray(log["steer_wheel"], float))
+    else:
+        tl = tr = np.asarray(log["delta"], float)
+    import jax
+
+    arm_x, _ = jax.vmap(moment_arms, in_axes=(None, 0, 0))(controller, tl, tr)  # (n, 4)
+    torque = np.stack([np.asarray(log[c], float) for c in TORQUES], axis=1)
+    c_t2f = np.asarray(controller.c_t2f)
+    return np.sum(np.asarray(arm_x) * c_t2f * torque, axis=1) / float(controller.mass)
 
 
 def find_logs(source: str | os.PathLike) -> list[tuple[str, Path]]:
@@ -113,8 +143,11 @@ def find_logs(source: str | os.PathLike) -> list[tuple[str, Path]]:
     raise UserError(f"{src}: no such file or directory")
 
 
-def run_logs(logs: Sequence[tuple[str, Path]], params, steering):
-    """Estimate on each log; returns [(name, t, EstimatorOutput as NumPy, summary dict)]."""
+def run_logs(logs: Sequence[tuple[str, Path]], params, steering, controller=None):
+    """Estimate on each log; returns [(name, t, EstimatorOutput as NumPy, summary dict)].
+
+    `steering` converts `steer_wheel` to road-wheel angles; `controller` (or None: no torque
+    vectoring) turns logged motor torques into the drive yaw moment (`drive_yaw_moment`)."""
     import jax
 
     from tvsjax.estimation import friction as fr
@@ -124,7 +157,8 @@ def run_logs(logs: Sequence[tuple[str, Path]], params, steering):
     for name, path in logs:
         log = load_log(path)
         delta = road_wheel_angle(log, steering)
-        _, out = est(params, log["t"], log["ay"], log["r"], log["vx"], delta)
+        mz = drive_yaw_moment(log, controller)
+        _, out = est(params, log["t"], log["ay"], log["r"], log["vx"], delta, mz)
         out = jax.tree.map(np.asarray, out)
         s = fr.summarise(params, out)
         if s["first_valid_index"] is not None:
@@ -132,6 +166,8 @@ def run_logs(logs: Sequence[tuple[str, Path]], params, steering):
         s["status_counts"] = {f.name: int(np.sum((out.status & int(f)) != 0))
                               for f in fr.Status if f.value}  # fmt: skip
         s["samples"] = int(log["t"].size)
+        s["drive_yaw_moment"] = ("logged" if "mz_long" in log else "from motor torques"
+                                 if np.any(mz != 0) else "none")  # fmt: skip
         s["source"] = str(path)
         results.append((name, log["t"], out, s))
     return results
