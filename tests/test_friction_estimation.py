@@ -329,8 +329,9 @@ def test_seed003_adaptive_tv_smoke(tmp_path, capsys):
 
 
 def test_drive_yaw_moment_from_logged_torques():
-    """Straight wheels (delta = 0, no toe): x_i = (s_f, −s_f, s_r, −s_r), C_T2F = (29, 29, 35, 35) 1/m, m = 296 kg
-    (TVS_SPEC 1, 7), so M_x/m = (29·s_f·(T_fl − T_fr) + 35·s_r·(T_rl − T_rr))/296."""
+    """Straight wheels (delta = 0, no toe): x_i = (s_f, −s_f, s_r, −s_r), C_T2F = (29, 29, 35,
+    35) 1/m, m = 296 kg (TVS_SPEC 1, 7), so
+    M_x/m = (29·s_f·(T_fl − T_fr) + 35·s_r·(T_rl − T_rr))/296."""
     from tvsjax.controller import ControllerParams
 
     n = 3

@@ -115,7 +115,7 @@ class FrictionEstimatorParams(eqx.Module):
     gyration squared (I_z = m·k², eq 19); `g` [m/s²]; `aero` [1/m] = ½ρC_lA/m (0 = no wings).
     Correction (Fig. 5): `eta_ay` (n,) knots of |a_y| [m/s²], `eta_f`, `eta_r` (n,) [-].
     RLS: `lambda_min`, `lambda_max` [-] forgetting bounds, `rate_ref` [rad/s] road-wheel steer
-    rate of full forgetting; `theta0` [1/rad] prior C₀, `p0` initial covariance [rad²],
+    rate of full forgetting; `theta0` [1/rad] prior C₀, `p0` initial covariance [1/rad²],
     `p_max` cap, `excitation_valid` [rad²] accumulated Σw·φ² at which the estimate becomes
     valid (not P: under forgetting P measures the memory, not the data seen); `c0_min`,
     `c0_max` [1/rad] clip. Gates: `phi_min` [rad], `lin_frac` [-], `mu_dry` [-] the car's peak
@@ -287,7 +287,7 @@ class EstimatorState(eqx.Module):
     """Memory of the estimator (one vehicle)."""
 
     theta: Array  # C₀ estimate [1/rad]
-    p: Array  # RLS covariance [rad²]
+    p: Array  # RLS covariance [1/rad²]
     r_prev: Array  # last yaw rate [rad/s]
     delta_prev: Array  # last road-wheel angle [rad]
     y_f: Array  # filtered regression output
