@@ -343,3 +343,28 @@ def test_drive_yaw_moment_from_logged_torques():
     np.testing.assert_allclose(mz, expect, rtol=1e-5)
     assert np.all(fl.drive_yaw_moment(log, None) == 0.0)  # no torque vectoring
     np.testing.assert_allclose(fl.drive_yaw_moment({**log, "mz_long": np.ones(n)}, None), 1.0)
+
+
+def test_adapt_controller_scales_friction_beliefs():
+    """The adaptive controller's yaw ceiling r_max(V) and slip-limit force F_xmax (at α = 0:
+    μ_x·F_z·R(k_limit), TVS_SPEC 4) scale with the friction estimate; 1 changes nothing."""
+    from tvsjax import controller as ctl
+    from tvsjax import tire as tr
+    from tvsjax.estimation import adaptive
+
+    cp = ctl.ControllerParams.per22()
+    low = adaptive.adapt_controller(cp, jnp.asarray(0.35))
+    v = jnp.asarray([5.0, 15.0, 25.0])
+    np.testing.assert_allclose(ctl.yaw_rate_limit(low, v), 0.35 * ctl.yaw_rate_limit(cp, v),
+                               rtol=1e-6)  # fmt: skip
+    f = lambda c: tr.fx_max(c.tire, 700.0, 0.0, c.k_limit)  # noqa: E731
+    np.testing.assert_allclose(f(low), 0.35 * f(cp), rtol=1e-5)
+    same = adaptive.adapt_controller(cp, jnp.asarray(1.0))
+    for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(cp), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    rec = dict(t=np.arange(1, 5) * 0.5, x=np.array([0.0, 5.0, 11.0, 20.0]),
+               beta=np.array([0.0, 0.1, -0.6, 0.0]), r=np.zeros(4),
+               r_ref=np.full(4, 0.2))  # fmt: skip
+    k = adaptive.kpis(rec, x_finish=10.0)
+    assert bool(k["spun"]) and float(k["time"]) == 1.5
+    np.testing.assert_allclose([k["beta_peak"], k["yaw_rms"]], [0.6, 0.2], rtol=1e-6)
