@@ -252,6 +252,16 @@ def main(argv=None) -> int:
               f"{fmt(m['convergence_time_s'], '6.2f', 6)} {fmt(eb, '6.1f', 6)} "
               f"{100 * m['steady_rel_error']:8.1f} {m['accuracy']:5.2f} "
               f"{m['ay_peak']:5.2f} {m['final_class']}")  # fmt: skip
+    # the seed's figures: C0 ≈ 12 on dry asphalt and ≈ 2.5 on packed snow (its Figs 9, 11-15)
+    sine = {m["surface"]: m for m in results if m["car"] == "seed003" and m["programme"] == "sine"}
+    if "dry" in sine and "packed_snow" in sine:
+        d, s_ = sine["dry"], sine["packed_snow"]
+        print(f"seed 003 reports C0 ~ 12 (dry) and ~ 2.5 (packed snow), ratio {2.5 / 12:.3f}; "
+              f"its Table I stiffnesses at its static axle loads give C_f0 = "
+              f"{d['c0_front_true']:.2f}, C_r0 = {d['c0_rear_true']:.2f} on dry; estimated here "
+              f"(seed car, sine): dry {d['c0_final']:.2f}, packed snow {s_['c0_final']:.2f}, "
+              f"ratio {s_['c0_final'] / d['c0_final']:.3f} (the snow/dry stiffness ratio of the "
+              f"surface model is the seed's 0.21 by construction)")  # fmt: skip
     print(f"wrote {args.out} ({len(results)} runs, {wall:.1f} s incl. compile)")
     return 0
 

@@ -60,15 +60,12 @@ def measured():
         # the rear axle exactly on the edge (half coverage), the front 1.57 m past it
         lr = float(dyn.PlantParams.per22().geometry.lr)
         cases["rear_on_edge"] = (mu_step, step_x + lr)
-        # one compiled call for every case with a surface, one for the plant without
-        names = [k for k in cases if cases[k][0] is not None]
+        # one compiled call for every case (the default surface is `Surface.uniform()`)
+        names = list(cases)
         plants = jax.tree.map(lambda *p: jnp.stack(p), *[_plant(cases[k][0]) for k in names])
         xs = jnp.asarray([cases[k][1] for k in names])
         c, fz = jax.jit(jax.vmap(_measure))(plants, xs)
-        out = {k: (np.asarray(c[i]), np.asarray(fz[i])) for i, k in enumerate(names)}
-        c, fz = jax.jit(_measure)(_plant(None))
-        out["none"] = (np.asarray(c), np.asarray(fz))
-        return out
+        return {k: (np.asarray(c[i]), np.asarray(fz[i])) for i, k in enumerate(names)}
 
 
 def _expected(fz, scale):
@@ -86,7 +83,7 @@ def test_custom_split_and_default(measured):
     np.testing.assert_allclose(c, _expected(fz, 0.4), rtol=1e-3)
     c, fz = measured["split"]  # left wheels (FL, RL) dry, right (FR, RR) packed snow
     np.testing.assert_allclose(c, _expected(fz, [1.0, 0.21, 1.0, 0.21]), rtol=1e-3)
-    # no surface = dry: the same forces to rounding
+    # the default plant's surface is dry
     np.testing.assert_allclose(measured["none"][0], measured["dry"][0], rtol=1e-12)
 
 
@@ -122,7 +119,22 @@ def test_friction_scale_reaches_the_tire(x64):
     mu, st = road_scales(s, jnp.full(4, 2.0 / 3.0), geo, 0.0, 0.0, 0.0)
     np.testing.assert_allclose(mu, np.array([1.0, 0.35, 1.0, 0.35]) * 2.0 / 3.0)
     np.testing.assert_allclose(st, [1.0, 0.21, 1.0, 0.21])
-    assert road_scales(None, 0.5, geo, 0.0, 0.0, 0.0) == (0.5, None)
+    assert road_scales(None, 0.5, geo, 0.0, 0.0, 0.0) == (0.5, None)  # no surface model
+
+
+@pytest.mark.slow  # two plant compiles; the default run's test_dynamics covers the defaults
+def test_default_plant_is_bitwise_the_plant_without_surface():
+    """The default `Surface.uniform()` changes no number: scales of exactly 1, coverage exactly
+    0 (compared with the surface-free path, `surface=None` set after construction)."""
+    p = dyn.PlantParams.per22()
+    bare = eqx.tree_at(lambda q: q.surface, p, None, is_leaf=lambda x: x is None)
+    st = dyn.PlantState.initial(12.0, params=p, vy0=0.3, r0=0.2)
+    inp = dyn.PlantInput(steer=0.4, torque=jnp.array([10.0, -5.0, 20.0, 3.0]))
+    step = jax.jit(dyn.step)
+    a = jax.tree.leaves(step(p, st, inp, 0.015))
+    b = jax.tree.leaves(step(bare, st, inp, 0.015))
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
     p = tr.TireParams.per22()
     alpha = jnp.linspace(0.0, 0.6, 601)
     peak = [float(jnp.max(tr.tire_forces(p, 700.0, alpha, 0.0, m, stiffness_scale=k)[1]))

@@ -233,9 +233,10 @@ class PlantParams(eqx.Module):
     Sub-models: `geometry` (`Geometry`), `tire` (`TireParams`), `steering` (`SteeringParams`),
     the plant's own copies. Static: `n_substeps`, the number of integrator substeps per `step`.
 
-    `surface` (`tvsjax.surface.Surface` or None): road surface under each wheel (friction and
-    stiffness scale, per wheel and by ground position); it multiplies `mu_road`. None (default)
-    is the plant without a surface model, i.e. dry asphalt, stiffness scale 1.
+    `surface` (`tvsjax.surface.Surface`): road surface under each wheel (friction and stiffness
+    scale, per wheel and by ground position); it multiplies `mu_road`. Default
+    `Surface.uniform()`: dry asphalt, scales 1, numerically identical to the plant without a
+    surface model, and its leaves can be swept or differentiated like any other.
     """
 
     mass: Array
@@ -313,7 +314,7 @@ class PlantParams(eqx.Module):
         self.steering = SteeringParams.per22() if steering is None else steering
         self.n_substeps = int(n_substeps)
         self.integrator = str(integrator)
-        self.surface = surface
+        self.surface = Surface.uniform() if surface is None else surface
 
     def __check_init__(self):
         if self.n_substeps < 1:

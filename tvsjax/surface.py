@@ -232,8 +232,9 @@ def road_scales(surface: Surface | None, mu_road: Array, geometry, x, y, psi):
     """What the plant passes to `tire.tire_forces`: (friction scale (4,), stiffness scale (4,)
     or None), for the plant's `mu_road` and its surface at the car's pose.
 
-    `surface = None` (the plant default) returns `(mu_road, None)`: exactly the plant without a
-    surface model (no extra operation in the tire call)."""
+    `surface = None` returns `(mu_road, None)`: the plant without a surface model (no extra
+    operation at all). The plant's default, `Surface.uniform()`, gives the same numbers bit for
+    bit (scales exactly 1, coverage exactly 0) and keeps the surface's leaves sweepable."""
     if surface is None:
         return mu_road, None
     gx, gy = wheel_ground_positions(geometry, x, y, psi)
