@@ -138,6 +138,7 @@ from tvsjax._numerics import safe_sqrt, smooth_abs
 from tvsjax._param import check_tree, param
 from tvsjax.kinematics import V_REG, Geometry
 from tvsjax.steering import SteeringParams, wheel_steer
+from tvsjax.surface import Surface, road_scales
 from tvsjax.tire import TireParams, tire_forces
 
 # --- motor RPM curve (TVS_SPEC 7) -------------------------------------------------------------
@@ -201,6 +202,11 @@ class PlantParams(eqx.Module):
     `geometry` (`Geometry`), `tire` (`TireParams`), `steering` (`SteeringParams`), the
     plant's own copies (the controller has its own beliefs). Static: `n_substeps`, the number
     of integrator substeps per `step`, and `integrator`.
+
+    `surface` (`tvsjax.surface.Surface`): road surface under each wheel (friction and stiffness
+    scale, per wheel and by ground position); it multiplies `mu_road`. Default
+    `Surface.uniform()`: dry asphalt, scales 1, numerically identical to the plant without a
+    surface model, and its leaves can be swept or differentiated like any other.
     """
 
     mass: Array = param(296.0, "kg", lo=0.0, plausible=(100.0, 1000.0),
@@ -256,6 +262,7 @@ class PlantParams(eqx.Module):
     steering: SteeringParams = eqx.field(default_factory=SteeringParams.per22)
     n_substeps: int = eqx.field(static=True, default=6, converter=int)
     integrator: Integrator = eqx.field(static=True, default="ros2", converter=_as_integrator)
+    surface: Surface = eqx.field(default_factory=Surface.uniform)
 
     def __check_init__(self):
         if self.n_substeps < 1:
@@ -606,8 +613,11 @@ class WheelForces(eqx.Module):
     p_brake: Array
 
     @classmethod
-    def at_loads(cls, params: PlantParams, fz, steer, p_brake) -> WheelForces:
-        fits = _tire.load_fits(params.tire, fz, params.mu_road)
+    def at_loads(cls, params: PlantParams, fz, steer, p_brake, road=None) -> WheelForces:
+        """`road`: (friction scale (4,), stiffness scale (4,)) from `surface.road_scales`;
+        None: the plant's `mu_road` and no stiffness scale."""
+        mu, stiff = (params.mu_road, None) if road is None else road
+        fits = _tire.load_fits(params.tire, fz, mu, stiff)
         return cls(params=params, fz=fz, fits=fits, steer=steer, p_brake=p_brake)
 
     def __call__(self, y: Array) -> _Wheel:
@@ -881,7 +891,8 @@ def substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, h
     y0 = jnp.concatenate([jnp.stack([state.vx, state.vy, state.r]), state.omega])
     fz = wheel_loads(p, state.vx, state.ax, state.ay)
     motor = motor_stage(p, state, inputs.torque, h)
-    forces = WheelForces.at_loads(p, fz, steer, inputs.brake)
+    road = road_scales(p.surface, p.mu_road, p.geometry, state.x, state.y, state.psi)
+    forces = WheelForces.at_loads(p, fz, steer, inputs.brake, road)
     lin = linearise(p, forces, y0, motor.t_wheel, p.integrator.frozen_jacobian)
 
     def rates(dy):

@@ -353,8 +353,11 @@ class LoadFits(eqx.Module):
     r_coef: Array
 
 
-def load_fits(params: TireParams, fz: ArrayLike, mu_road: ArrayLike = 1.0) -> LoadFits:
-    """`LoadFits` of the loads `fz` [N] on a road of friction scale `mu_road`."""
+def load_fits(params: TireParams, fz: ArrayLike, mu_road: ArrayLike = 1.0,
+              stiffness_scale: ArrayLike | None = None) -> LoadFits:  # fmt: skip
+    """`LoadFits` of the loads `fz` [N] on a road of friction scale `mu_road` and (road
+    surface, `tvsjax.surface`) stiffness scale `stiffness_scale` on C and k_x alike (None: 1;
+    equal scaling leaves η0 = C·μ_x/(k_x·μ_y) unchanged)."""
     fz = jnp.asarray(fz)
     fz_pos = jnp.maximum(fz, 0.0)
     fz_n = jnp.maximum(fz, FZ_FLOOR)
@@ -362,6 +365,9 @@ def load_fits(params: TireParams, fz: ArrayLike, mu_road: ArrayLike = 1.0) -> Lo
     mux_ = mux(params, fz) * mu_road
     muy_ = muy(params, fz) * mu_road
     c_ = cornering_stiffness(params, fz)
+    if stiffness_scale is not None:
+        kx_ = kx_ * stiffness_scale
+        c_ = c_ * stiffness_scale
     eta0 = c_ * mux_ / (kx_ * muy_)
     return LoadFits(fz_pos, fz_n, kx_, mux_, muy_, c_, eta0, params.r_coef)
 
@@ -427,6 +433,7 @@ def tire_forces(
     alpha: ArrayLike,
     slip: ArrayLike,
     mu_road: ArrayLike = 1.0,
+    stiffness_scale: ArrayLike | None = None,
 ) -> tuple[Array, Array]:
     """Longitudinal and lateral tire force (TVS_SPEC 4, eq. 14.20–14.21), in tire axes.
 
@@ -437,12 +444,14 @@ def tire_forces(
         slip: SAE slip ratio S [-], S > 0 driving, gives F_x > 0.
         mu_road: road friction scale multiplying both μ_x and μ_y (plant: 2/3 by default in
             the vehicle model; 1 = Calspan belt). Broadcastable, e.g. one per wheel (split-μ).
+        stiffness_scale: road surface scale on both C(F_z) and k_x(F_z) (`tvsjax.surface`);
+            None (default) = 1 without an extra operation. Broadcastable like `mu_road`.
 
     All arguments broadcast together; returns `(fx, fy)` in N with the broadcast shape.
     Finite with finite gradients everywhere, including S = α = 0 and F_z <= 0.
     Equal to `forces_at(load_fits(params, fz, mu_road), alpha, slip)`.
     """
-    return forces_at(load_fits(params, fz, mu_road), alpha, slip)
+    return forces_at(load_fits(params, fz, mu_road, stiffness_scale), alpha, slip)
 
 
 def fx_max(

@@ -33,6 +33,7 @@ _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax.cli.export",
     "tvsjax.cli.sweep",
     "tvsjax.cli.criteria",
+    "tvsjax.cli.estimate_friction",
 )
 
 
