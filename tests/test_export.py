@@ -331,3 +331,276 @@ def test_refitted_spline_lengths_and_period_are_exported():
     r["controller"]["tire.c_val"] = [0.0, 1.0]
     with pytest.raises(UserError, match="same length"):
         export.controller_from_result(r)
+
+
+# --- a team's real startup.m (issue 13, item 5) ---------------------------------------------------
+
+# Written for this test in the style of PER's startup.m: section comments, a block comment,
+# `...` continuations, Simulink.Parameter objects in both forms (value in the constructor, and
+# the block form with .Value and other properties), casts, arithmetic on earlier scalars, a
+# column vector, and the other things a real script holds (clear, addpath, load, strings,
+# structs, a matrix, variables that are not controller constants). The numbers are PER22's
+# (TVS_SPEC 1 and 4), typed here by hand.
+TEAM_STARTUP = """\
+%% PER22 Torque Vectoring - startup script
+% Run before simulating TV_Controller.slx or generating code
+clear; clc;
+addpath('lib'); addpath('models/tire')
+load('tire_data/Hoosier_R25B_fit.mat')   % brings in raw TTC data, not used below
+g = 9.81;            % gravity [1x1][m/s^2]
+Ts = 0.001;          % plant sample time [1x1][s]
+mass = 296;          % vehicle mass incl. driver [1x1][kg]
+model_name = 'TV_Controller';
+opts.solver = 'ode4';
+
+%% Control
+P = 30; % Proportional gain for PI controller [1x1][1/s]
+I = 30; % Integral gain for PI controller [1x1][1/s^2]
+T = 100; % Control signal feedback gain [1x1][1/s]
+mu_factor = Simulink.Parameter(2/3); % calspan vs actual [1x1][unitless]
+
+%% Constants
+t = Simulink.Parameter(0.015); % Controller timing [1x1][s]
+RE = Simulink.Parameter(0.2228169); % Effective tire radius [1x1][m]
+s = Simulink.Parameter([0.647895 0.62102]); % Half track width [1x2][m]
+l = Simulink.Parameter([0.7922471, 0.7828529]); % CoG to axle [1x2][m]
+gr = Simulink.Parameter([6.63043 6.63043 ...
+    7.95652 7.95652]); % Gear ratio [1x4][unitless]
+motor_limit_torque = Simulink.Parameter([-25 25]); % min & max motor torque [1x2][Nm]
+motor_limit_power = Simulink.Parameter(15000*[1 1 1 1]); % not a literal row: skipped
+motor_efficiency = Simulink.Parameter([0.85 0.85 0.85 0.85]);
+gearbox_efficiency = Simulink.Parameter([0.97 0.97 0.97 0.97]);
+J_z = Simulink.Parameter;
+J_z.Value = 75;
+J_z.CoderInfo.StorageClass = 'ExportedGlobal';
+J_z.DataType = 'single';
+min_speed_regen = Simulink.Parameter(85); % [1x1][rad/s]
+T2F = Simulink.Parameter(single([29 29 35 35])); % Motor torque to ground force [1x4][1/m]
+
+%{
+Old tuning, kept for reference:
+P = 12;
+%}
+
+%% Tunable Parameters
+tau = Simulink.Parameter(0); % motor time constant [1x1][s]
+k_limit = Simulink.Parameter(3.461);
+Ku = Simulink.Parameter(0.24/g); % Understeer gradient [1x1][s^2/m]
+V_target = Simulink.Parameter([0 3 6 9 12 15 18 21 25 31]);
+max_yaw_field = Simulink.Parameter([1.34 1.34 1.34 1.66 1.14 1.24 0.754 0.849 0.85 0.85]);
+
+%% Braking
+brakecoeff = Simulink.Parameter([61.3278 61.3278 40.5366 40.5366]); % [1x4][Nm/MPa]
+
+%% Steering Model
+steer_slope = Simulink.Parameter(0.00962); S1 = Simulink.Parameter(7e-05);
+S2 = Simulink.Parameter(-0.0038); S3 = Simulink.Parameter(0.6536);
+S4 = Simulink.Parameter(0.1061);
+steer_map = [0 1; 2 3];
+
+%% Tire Models
+A1 = Simulink.Parameter(39.8344); A2 = Simulink.Parameter(813.078);
+B1 = 1.287e-06; B2 = -0.002325; B3 = 3.797;
+C1 = -2.541e-09; C2 = 5.279e-06; C3 = -0.003943; C4 = 3.634;
+FZ_C = Simulink.Parameter([0; 204.13; 427.04; 668.1; 895.72; 1124.4; 1324.4]);
+C_param = Simulink.Parameter([0 13757.41 21278.97 26666.02 30253.47 30313.18 30313.18]);
+a = 1.14; b = -0.03291; c = -1.14; d = -1.027; % R(k) = a*e^(b*k) + c*e^(d*k)
+disp('startup done')
+"""
+
+TEAM_VALUES = {  # what the file says, in the file's own numbers
+    "P": 30.0, "I": 30.0, "T": 100.0, "mu_factor": 2 / 3, "t": 0.015, "RE": 0.2228169,
+    "s": [0.647895, 0.62102], "l": [0.7922471, 0.7828529],
+    "gr": [6.63043, 6.63043, 7.95652, 7.95652], "motor_limit_torque": [-25.0, 25.0],
+    "motor_efficiency": [0.85] * 4, "gearbox_efficiency": [0.97] * 4, "J_z": 75.0,
+    "min_speed_regen": 85.0, "T2F": [29.0, 29.0, 35.0, 35.0], "tau": 0.0, "k_limit": 3.461,
+    "Ku": 0.24 / 9.81, "V_target": [0.0, 3, 6, 9, 12, 15, 18, 21, 25, 31],
+    "max_yaw_field": [1.34, 1.34, 1.34, 1.66, 1.14, 1.24, 0.754, 0.849, 0.85, 0.85],
+    "brakecoeff": [61.3278, 61.3278, 40.5366, 40.5366], "steer_slope": 0.00962, "S1": 7e-05,
+    "S2": -0.0038, "S3": 0.6536, "S4": 0.1061, "A1": 39.8344, "A2": 813.078, "B1": 1.287e-06,
+    "B2": -0.002325, "B3": 3.797, "C1": -2.541e-09, "C2": 5.279e-06, "C3": -0.003943,
+    "C4": 3.634, "FZ_C": [0.0, 204.13, 427.04, 668.1, 895.72, 1124.4, 1324.4],
+    "C_param": [0.0, 13757.41, 21278.97, 26666.02, 30253.47, 30313.18, 30313.18],
+    "a": 1.14, "b": -0.03291, "c": -1.14, "d": -1.027,
+}  # fmt: skip
+
+
+@pytest.fixture
+def startup_m(tmp_path):
+    p = tmp_path / "startup.m"
+    p.write_text(TEAM_STARTUP)
+    return p
+
+
+def _line_of(text):
+    return next(i for i, ln in enumerate(TEAM_STARTUP.splitlines(), 1) if text in ln)
+
+
+def test_read_startup_reads_a_team_file_and_reports_what_it_skips(startup_m):
+    team = export.read_startup(startup_m)  # a path
+    assert team.known() == TEAM_VALUES
+    assert team.source == str(startup_m)
+    assert sorted(team.unknown) == ["Ts", "g", "mass"]
+    assert team.lines["J_z"] == _line_of("J_z.Value = 75;")
+    assert team.lines["gr"] == _line_of("gr = Simulink.Parameter([6.63043")
+    skipped = {(ln, why.split(" (")[0]) for ln, _, why in team.ignored}
+    for text, why in [
+        ("clear; clc;", "not an assignment"),
+        ("addpath('lib')", "not an assignment"),
+        ("load('tire_data", "not an assignment"),
+        ("model_name = ", "a string"),
+        ("opts.solver", "a struct field"),
+        ("J_z.CoderInfo", "Simulink.Parameter property CoderInfo.StorageClass"),
+        ("J_z.DataType", "Simulink.Parameter property DataType"),
+        ("motor_limit_power = ", "uses 'Simulink', which is not a scalar read before it"),
+        ("steer_map = ", "a matrix"),
+        ("disp('startup done')", "not an assignment"),
+    ]:
+        assert (_line_of(text), why) in skipped or any(
+            ln == _line_of(text) for ln, _ in skipped
+        ), (text, why, sorted(skipped))
+    # the old tuning inside the %{ %} block comment is not read
+    assert team.values["P"] == 30.0
+    report = "\n".join(team.report())
+    assert f"{startup_m}:{_line_of('steer_map')}: skipped" in report and "Ts" in report
+    # the strict reader refuses the same file, naming the line
+    with pytest.raises(UserError, match=f"line {_line_of('clear; clc;')}"):
+        export.read_matlab(startup_m)
+    assert export.read_matlab(startup_m, strict=False) == team.values
+
+
+def test_read_startup_statement_forms():
+    t = export.read_startup(
+        "x = [1 -2, 3 * 4]; y = [1 - 2]; z = single(int32(7)); w = 2^3/4;\n"
+        "v = Simulink.Parameter; v.Value = [1;2;3];\nu = x; q = undefined_thing + 1;\n"
+    )
+    # MATLAB's row rules: "1 -2" two elements, "1 - 2" one (closed form)
+    assert t.values == {"x": [1.0, -2.0, 12.0], "y": [-1.0], "z": 7.0, "w": 2.0,
+                        "v": [1.0, 2.0, 3.0], "u": [1.0, -2.0, 12.0]}  # fmt: skip
+    assert [why for _, _, why in t.ignored] == [
+        "uses 'undefined_thing', which is not a scalar read before it"
+    ]
+
+
+def test_startup_to_tuned_export_to_diff_round_trip(startup_m, run_dir, capsys):
+    team = export.read_startup(startup_m)
+    # the team's file as a controller: every value it has, PER22's for the tvsjax-only ones
+    base = export.controller_from_per(team.values, ignore_unknown=True, partial=True,
+                                      source=str(startup_m))  # fmt: skip
+    assert export.missing_names(team.values) == ["motor_limit_power", *export.TVSJAX_ONLY]
+    table = export.controller_table(base)
+    assert table["p_gain"] == 30.0 and table["ku"] == 0.24 / 9.81 and table["period"] == 0.015
+    assert table["tire.c_fz"] == TEAM_VALUES["FZ_C"]
+    # the tuned export, read back, against the team's file: exactly the tuned names differ.
+    # result.json as the float32 tuner writes it (tune.controller_dict: shortest float32
+    # decimals), PER22 plus CHANGES
+    from tvsjax import tune
+
+    res = _result(controller={**tune.controller_dict(ControllerParams.per22()), **CHANGES})
+    cp = export.controller_from_result(res)
+    tuned = export.read_matlab(export.to_matlab(cp, _prov()))
+    rows = {r.name: r for r in export.diff_values(team.values, tuned)}
+    changed = sorted(n for n, r in rows.items() if r.status == "changed")
+    # CHANGES in PER's names: p_gain P, i_gain I, yaw_rmax max_yaw_field, tire.kx_coef A1 A2,
+    # tire.c_val C_param, mu_factor_y mu_factor, geometry.sf s (mu_factor_x and
+    # tire.lambda_muy are tvsjax-only names, not in the team's file)
+    assert changed == sorted(["P", "I", "max_yaw_field", "A1", "A2", "C_param", "mu_factor", "s"])
+    assert rows["P"].old == 30.0 and rows["P"].new == 41.73
+    assert rows["P"].rel == pytest.approx((41.73 - 30) / 30, rel=1e-12)
+    assert rows["motor_limit_power"].status == "not in the old file"
+    assert rows["tire_lambda_muy"].status == "not in the old file"
+    assert {r.name for r in rows.values() if r.status == "only in the old file"} == {
+        "Ts", "g", "mass"}  # fmt: skip
+    assert rows["k_limit"].status == "unchanged"
+    # K_u = 0.24/g in float32 is 0.024464831 (shortest float32 decimal): rounding, not a change
+    assert rows["Ku"].status == "rounding only" and abs(rows["Ku"].rel) < 1e-7
+    # the same through the CLI, writing nothing
+    before = sorted(run_dir.rglob("*"))
+    assert main(["export", str(run_dir), "--diff", str(startup_m)]) == 0
+    cap = capsys.readouterr()
+    out = cap.out.splitlines()
+    p_line = next(ln for ln in out if ln.startswith("P "))
+    assert "30" in p_line and "41.73" in p_line and "+39.1 %" in p_line
+    assert "8 changed" in cap.out and "3 only in startup.m" in cap.out
+    assert "\nKu " not in cap.out  # rounding only: counted, not listed
+    assert "skipped 'steer_map = [0 1; 2 3]': a matrix" in cap.err
+    assert sorted(run_dir.rglob("*")) == before
+
+
+def test_export_refuses_to_overwrite_without_force(run_dir, capsys):
+    assert main(["export", str(run_dir), "--format", "matlab"]) == 0
+    f = run_dir / "export" / "startup_tvsjax.m"
+    f.write_text("% edited by hand\n")
+    _fails(["export", str(run_dir), "--format", "all"], capsys, "pass --force")
+    assert f.read_text() == "% edited by hand\n"
+    assert sorted(p.name for p in (run_dir / "export").iterdir()) == ["startup_tvsjax.m"]
+    assert main(["export", str(run_dir), "--format", "all", "--force"]) == 0
+    assert export.read_matlab(f)["P"] == 41.73
+
+
+def test_plain_matlab_mode_round_trips_exactly(tmp_path):
+    text = export.to_matlab(_cp(), _prov(), plain=True)
+    assert "Simulink.Parameter(" not in text
+    assert "k_limit = 3.4609999656677246; % Combined slip" in text
+    p = tmp_path / "p.m"
+    p.write_text(text)
+    assert export.read_matlab(p) == export.per_values(_cp())
+
+
+def test_mat_file_round_trips_exactly(run_dir):
+    scipy_io = pytest.importorskip("scipy.io")
+    assert main(["export", str(run_dir), "--format", "mat"]) == 0
+    path = run_dir / "export" / "tvs_params.mat"
+    assert export.read_mat(path) == export.per_values(_cp())
+    raw = scipy_io.loadmat(str(path))
+    assert raw["max_yaw_field"].shape == (1, 10) and raw["P"].shape == (1, 1)
+    prov = json.loads(str(raw["tvsjax_provenance"][0]))
+    assert prov["config_hash"] == PROVENANCE["config_hash"] and prov["verdict"]["passed"]
+
+
+def test_float_c_header_values_and_length_macros():
+    text = export.to_c_header(_cp(), _prov(), ctype="float")
+    assert "#define TVS_max_yaw_field_LEN 10" in text
+    assert "static const float TVS_max_yaw_field[TVS_max_yaw_field_LEN] = {1.5f, 1.34f," in text
+    assert "static const float TVS_k_limit = 3.461f;" in text  # shortest float32 decimal
+    got = export.read_c_header(text)  # the decimals as written; a C compiler rounds to float32
+    for k, v in export.per_values(_cp()).items():
+        np.testing.assert_array_equal(np.float32(got[k]), np.float32(v), err_msg=k)
+    # the double header carries the same length macros, arrays keep their literal sizes
+    dbl = export.to_c_header(_cp(), _prov())
+    assert "#define TVS_V_target_LEN 10" in dbl and "TVS_V_target[10]" in dbl
+    with pytest.raises(UserError, match="length macro TVS_n is not defined"):
+        export.read_c_header("static const float TVS_x[TVS_n] = {1.0f};")
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_float_c_header_compiles_to_the_float32_values(tmp_path):
+    values = export.per_values(_cp())
+    (tmp_path / "tvs_params.h").write_text(export.to_c_header(_cp(), _prov(), ctype="float"))
+    body = []
+    for name, v in values.items():
+        if isinstance(v, list):  # loop bound from the length macro
+            body.append(f'for (i = 0; i < TVS_{name}_LEN; i++) printf("{name} %.9g\\n", '
+                        f"(double)TVS_{name}[i]);")  # fmt: skip
+        else:
+            body.append(f'printf("{name} %.9g\\n", (double)TVS_{name});')
+    src = ('#include <stdio.h>\n#include "tvs_params.h"\nint main(void) { int i; '
+           + " ".join(body) + " return 0; }\n")  # fmt: skip
+    (tmp_path / "t.c").write_text(src)
+    subprocess.run(["cc", "-std=c99", "-Wall", "-Werror", "-o", str(tmp_path / "t"),
+                    str(tmp_path / "t.c")], check=True, capture_output=True)  # fmt: skip
+    out = subprocess.run([str(tmp_path / "t")], check=True, capture_output=True, text=True).stdout
+    got: dict = {}
+    for line in out.splitlines():
+        k, x = line.split()
+        got.setdefault(k, []).append(np.float32(float(x)))
+    for name, v in values.items():
+        assert got[name] == list(np.atleast_1d(np.float32(v))), name
+
+
+def test_c_header_reader_accepts_a_path(tmp_path):
+    p = tmp_path / "tvs_params.h"
+    p.write_text(export.to_c_header(_cp(), _prov()))
+    assert export.read_c_header(p) == export.per_values(_cp())
+    with pytest.raises(UserError, match="no such C header"):
+        export.read_c_header(tmp_path / "missing.h")
