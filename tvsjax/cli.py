@@ -24,6 +24,7 @@ _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax._cli_tune",
     "tvsjax._cli_export",
     "tvsjax._cli_sweep",
+    "tvsjax._cli_report",
 )
 
 

@@ -28,6 +28,11 @@ Definitions (`Trace` fields in SI units; windows in seconds of simulation time t
 - `fallback_fraction` [-]: fraction of controller steps whose allocation was not optimal.
 - `exit_speed` [m/s]: speed at the end of the manoeuvre; `max_lateral_offset` [m]:
   max |y| (path deviation proxy for straight-line tests).
+- `path_error` [m], `speed_error` [m/s]: how far the run left its reference path and its
+  target speed (`tracking`, which needs the manoeuvre; the others come from `compute`).
+
+`KPI_APPLIES` / `applies` say which KPIs mean something for which manoeuvre kind; outputs
+for people report the others as null.
 """
 
 from __future__ import annotations
@@ -61,6 +66,8 @@ KPI_NAMES = (
     "fallback_fraction",
     "exit_speed",
     "max_lateral_offset",
+    "path_error",
+    "speed_error",
 )
 
 KPI_UNITS = {
@@ -80,6 +87,8 @@ KPI_UNITS = {
     "fallback_fraction": "-",
     "exit_speed": "m/s",
     "max_lateral_offset": "m",
+    "path_error": "m",
+    "speed_error": "m/s",
 }
 
 
@@ -216,3 +225,111 @@ def compute(tr: Trace, duration: Array, t_event: Array, wheelbase: Array) -> dic
         exit_speed=exit_speed,
         max_lateral_offset=max_lateral_offset,
     )
+
+
+# --- tracking of the manoeuvre's path and speed (status flags OFF_PATH, SPEED_NOT_HELD) --------
+
+OFF_PATH_TOL = 1.5
+"""Largest distance [m] from the reference path that still counts as on it: half the width of
+a Formula Student skidpad lane (3 m). Beyond it the run's status gets `OFF_PATH`."""
+SPEED_TOL = 1.0
+"""Absolute speed tolerance [m/s] of `SPEED_NOT_HELD`."""
+SPEED_TOL_REL = 0.1
+"""Relative speed tolerance of `SPEED_NOT_HELD` (of the target speed); the larger one counts."""
+
+TRACKING_NAMES = ("path_error", "speed_error")
+"""The KPIs of `KPI_NAMES` that `tracking` computes (`compute` the others)."""
+
+
+def _segment_distance(px, py, ax, ay, bx, by):
+    """Distance [m] from the point (px, py) to each segment a-b (arrays of segments)."""
+    dx, dy = bx - ax, by - ay
+    len2 = dx * dx + dy * dy
+    ok = len2 > 1e-12
+    u = jnp.where(ok, ((px - ax) * dx + (py - ay) * dy) / jnp.where(ok, len2, 1.0), 0.0)
+    u = jnp.clip(u, 0.0, 1.0)
+    return safe_norm(px - (ax + u * dx), py - (ay + u * dy))
+
+
+def path_distance(x: Array, y: Array, path_x: Array, path_y: Array) -> Array:
+    """Distance [m] of each point (x[k], y[k]) (ground frame) to the polyline (path_x, path_y):
+    the minimum over its segments of the point-to-segment distance. Shapes (n,), (m,) -> (n,).
+    Evaluated in blocks of time samples (`lax.map`), so the memory is O(block·m), not O(n·m)."""
+    import jax
+
+    ax, ay, bx, by = path_x[:-1], path_y[:-1], path_x[1:], path_y[1:]
+
+    def one(p):
+        return jnp.min(_segment_distance(p[0], p[1], ax, ay, bx, by))
+
+    return jax.lax.map(one, jnp.stack([x, y], axis=-1), batch_size=64)
+
+
+def tracking(tr: Trace, man, duration: Array) -> dict[str, Array]:
+    """How well the run followed the manoeuvre's reference (ONE run, inside jit).
+
+    - `path_error` [m]: max distance of the CoG from the reference path over the manoeuvre,
+      for path-following manoeuvres (`man.path_w` = 1: skidpad, lane change, split-μ); 0 for
+      the others.
+    - `speed_error` [m/s]: mean |V − V_target| over the last `STEADY_WINDOW` s of the
+      manoeuvre at the samples where the driver tracks a speed (pedal not overridden,
+      `pedal_w` < 0.5); 0 where it never does (acceleration, braking).
+    - `speed_tolerance` [m/s]: max(`SPEED_TOL`, `SPEED_TOL_REL`·mean target speed) there.
+
+    `man` is the run's `tvsjax.manoeuvres.Manoeuvre`; `duration` the manoeuvre's length [s].
+    """
+    from tvsjax import manoeuvres as _man
+
+    t = tr.t
+    in_run = t <= duration + 1e-9
+    dist = path_distance(tr.x, tr.y, man.path_x, man.path_y)
+    path_error = jnp.where(man.path_w > 0.5, jnp.max(jnp.where(in_run, dist, 0.0)), 0.0)
+    _, pw = _man.pedal_at(man, t)  # elementwise in t
+    steady = in_run & (t >= duration - STEADY_WINDOW) & (pw < 0.5)
+    w = steady.astype(t.dtype)
+    speed = safe_norm(tr.vx, tr.vy)
+    speed_error = _mean(jnp.abs(speed - tr.target_speed), w)
+    tol = jnp.maximum(SPEED_TOL, SPEED_TOL_REL * _mean(tr.target_speed, w))
+    return dict(path_error=path_error, speed_error=speed_error, speed_tolerance=tol)
+
+
+KPI_APPLIES: dict[str, tuple[str, ...] | None] = {
+    "ay_steady": ("constant_velocity_turn", "step_steer", "ramp_steer",
+                  "constant_steer_increasing_speed", "skidpad"),
+    "yaw_gain": ("constant_velocity_turn", "step_steer", "ramp_steer",
+                 "constant_steer_increasing_speed"),
+    "understeer_gradient": ("ramp_steer", "constant_steer_increasing_speed",
+                            "constant_velocity_turn"),
+    "responsiveness": ("constant_velocity_turn", "step_steer", "ramp_steer", "sine_steer",
+                       "sine_with_dwell", "impulse_steer"),
+    "time_to_75m": ("acceleration",),
+    "reached_75m": ("acceleration",),
+    "braking_distance": ("braking", "split_mu_braking"),
+    "stopped": ("braking", "split_mu_braking"),
+    "max_lateral_offset": ("acceleration", "braking", "split_mu_braking"),
+    "path_error": ("skidpad", "double_lane_change", "split_mu_braking"),
+    "speed_error": ("constant_velocity_turn", "step_steer", "ramp_steer",
+                    "constant_steer_increasing_speed", "sine_steer", "sine_with_dwell",
+                    "impulse_steer", "double_lane_change", "skidpad"),
+}  # fmt: skip
+"""Manoeuvre kinds each KPI means something for (a KPI not listed applies to every kind). The
+others still get a finite value inside jit (the tuner needs one); reports show them as null.
+`ay_steady`/`yaw_gain` need a held steering input, `understeer_gradient` a slow sweep through
+the linear range, `responsiveness` a steering-wheel input (not the path-following driver),
+`max_lateral_offset` a straight line (a skidpad's |y| is its diameter), `path_error` the
+path-following driver, `speed_error` a driver that tracks a target speed."""
+
+
+def applies(name: str, kind: str, values: dict | None = None) -> bool:
+    """Whether KPI `name` means something for a run of manoeuvre `kind` (`KPI_APPLIES`); with
+    the run's KPI `values` ({name: number}) also the data rules: `time_to_75m` only when 75 m
+    were reached, `braking_distance` only when the car stopped."""
+    kinds = KPI_APPLIES.get(name)
+    if kinds is not None and kind not in kinds:
+        return False
+    if values is not None:
+        if name == "time_to_75m" and values.get("reached_75m") == 0:
+            return False
+        if name == "braking_distance" and values.get("stopped") == 0:
+            return False
+    return True

@@ -54,6 +54,8 @@ class Status(enum.IntFlag):
     INFEASIBLE = 2  # some allocation steps failed even after relaxation
     SPUN_OUT = 4  # |β| or |r| beyond the spin thresholds at some time
     NUMERICAL = 8  # a non-finite state appeared; the run was frozen at the last finite one
+    OFF_PATH = 16  # path-following: left the reference path by > kpis.OFF_PATH_TOL
+    SPEED_NOT_HELD = 32  # steady window: |V - V_target| above kpis.tracking's tolerance
 
 
 class Scenario(eqx.Module):
@@ -283,13 +285,33 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
 
     body = jax.checkpoint(period_step) if config.checkpoint else period_step
     final, (trace, problems) = jax.lax.scan(body, carry0, jnp.arange(n_steps))
-    kp = _kpis.compute(
-        trace, jnp.minimum(man.duration, n_steps * period), man.t_event, cp.geometry.wheelbase
-    )
+    window = jnp.minimum(man.duration, n_steps * period)
+    kp = _kpis.compute(trace, window, man.t_event, cp.geometry.wheelbase)
+    status, track = window_status(final.flags, trace, man, window)
+    kp = {**kp, **{k: track[k] for k in _kpis.TRACKING_NAMES}}
     trace = decimate(trace, config.decimate)
     return SimResult(
-        trace=trace, kpis=kp, status=final.flags, final_plant=final.plant, problems=problems
+        trace=trace, kpis=kp, status=status, final_plant=final.plant, problems=problems
     )
+
+
+def window_status(flags: Array, trace: _kpis.Trace, man: Manoeuvre, duration: Array):
+    """Final `Status` of one run from the loop's flags and its full-rate trace: FALLBACK and
+    INFEASIBLE from the allocation steps INSIDE the manoeuvre (t <= duration, the window of
+    `fallback_fraction`, so FALLBACK is set exactly when that fraction is > 0), plus
+    OFF_PATH (`path_error` > `kpis.OFF_PATH_TOL`) and SPEED_NOT_HELD (`speed_error` >
+    `speed_tolerance`) from `kpis.tracking`. Returns (status, tracking KPIs)."""
+    in_run = trace.t <= duration + 1e-9
+    st = jnp.where(in_run, trace.alloc_status, 0)
+    flags = flags & ~jnp.int32(int(Status.FALLBACK) | int(Status.INFEASIBLE))
+    flags = flags | jnp.where(jnp.any(st != 0), int(Status.FALLBACK), 0)
+    failed = jnp.any((st & int(AllocStatus.FAILED)) != 0)
+    flags = flags | jnp.where(failed, int(Status.INFEASIBLE), 0)
+    track = _kpis.tracking(trace, man, duration)
+    flags = flags | jnp.where(track["path_error"] > _kpis.OFF_PATH_TOL, int(Status.OFF_PATH), 0)
+    slow = track["speed_error"] > track["speed_tolerance"]
+    flags = flags | jnp.where(slow, int(Status.SPEED_NOT_HELD), 0)
+    return flags.astype(jnp.int32), track
 
 
 @eqx.filter_jit

@@ -1,0 +1,1 @@
+"""Application layer: figures, reports and run directories built on the library below."""
