@@ -366,11 +366,13 @@ def test_unfinished_tune_report_says_how_to_resume(tmp_path):
 
 
 def test_sweep_report_statistics_over_ok_points(tmp_path):
+    """A sweep directory as `tvsjax.sweep` writes it (summary.json with the parameters as
+    `dataclasses.asdict(sweep.Parameter)`: name, lo, hi, unit, scale, points)."""
     d = tmp_path / "sweep"
     d.mkdir()
     summary = {"tvsjax_version": "0.1.0", "spec": "spec.toml", "spec_hash": "h", "design": "grid",
                "n_points": 4, "table": "results.csv", "kpis": {"yaw_rms": "rad/s"},
-               "parameters": [{"name": "plant.mass", "min": 270.0, "max": 330.0, "unit": "kg",
+               "parameters": [{"name": "plant.mass", "lo": 270.0, "hi": 330.0, "unit": "kg",
                                "scale": "linear", "points": 4}],
                "status_counts": {"OK": 3, "SPUN_OUT": 1}}  # fmt: skip
     (d / "summary.json").write_text(json.dumps(summary))

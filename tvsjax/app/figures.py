@@ -309,8 +309,14 @@ def spline_figure(curves: Sequence[tuple[str, Any]], v_max: float | None = None)
     wide and light so that a later curve equal to it stays visible on top of it; the lower
     panel shows each curve minus the first (an unchanged curve is a flat zero line, said so in
     its label)."""
+    import jax
+
     from tvsjax.controller import yaw_rate_limit
 
+    def native(cp):  # float64 controllers (tvsjax.export builds them so) in JAX's precision
+        return jax.tree.map(lambda a: np.asarray(a, dtype=np.float32), cp)
+
+    curves = [(label, native(cp)) for label, cp in curves]
     fig, (a1, a2) = new_figure((7.5, 5.5), 2, 1, sharex=True, height_ratios=(3, 1.4))
     cps = [cp for _, cp in curves]
     vmax = float(v_max if v_max is not None else max(float(np.asarray(cp.yaw_v)[-1]) for cp in cps))

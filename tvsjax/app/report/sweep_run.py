@@ -72,9 +72,12 @@ def sweep_report(d: Path, rep: Report) -> None:
     if params:
         rep.add(Heading(2, "Swept parameters"))
         cols = ["name", "min", "max", "unit", "scale", "points"]
-        rep.add(Table(cols, [[p.get("name"), fmt(p.get("min")), fmt(p.get("max")),
-                              p.get("unit") or "", p.get("scale", ""), fmt(p.get("points"))]
-                             for p in params]))  # fmt: skip
+        rows = []
+        for p in params:  # dataclasses.asdict(tvsjax.sweep.Parameter)
+            lo, hi = p.get("lo", p.get("min")), p.get("hi", p.get("max"))
+            rows.append([p.get("name"), fmt(lo), fmt(hi), p.get("unit") or "",
+                         p.get("scale", ""), fmt(p.get("points"))])  # fmt: skip
+        rep.add(Table(cols, rows))
     rep.add(Heading(2, "Statuses"))
     counts = s.get("status_counts") or {}
     rep.add(status_legend_table({"points": counts}))
