@@ -536,6 +536,12 @@ def test_export_refuses_to_overwrite_without_force(run_dir, capsys):
     assert sorted(p.name for p in (run_dir / "export").iterdir()) == ["startup_tvsjax.m"]
     assert main(["export", str(run_dir), "--format", "all", "--force"]) == 0
     assert export.read_matlab(f)["P"] == 41.73
+    # variant flags name the format they belong to
+    _fails(["export", str(run_dir), "--format", "json", "--float"], capsys, "--format c or all")
+    _fails(["export", str(run_dir), "--format", "c", "--plain"], capsys, "--format matlab or")
+    _fails(["export", str(run_dir)], capsys, "give --format FORMAT")
+    assert main(["export", str(run_dir), "--format", "c", "--float", "--force"]) == 0
+    assert "static const float TVS_P = 41.73f;" in (run_dir / "export" / "tvs_params.h").read_text()
 
 
 def test_plain_matlab_mode_round_trips_exactly(tmp_path):

@@ -83,6 +83,12 @@ def _export(args) -> int:
 
     if args.format is None and args.diff is None:
         raise UserError("give --format FORMAT (or --diff STARTUP_M to compare only)")
+    if args.float and args.format not in ("c", "all"):
+        raise UserError(f"--float is for the C header: use it with --format c or all, not "
+                        f"--format {args.format}")  # fmt: skip
+    if args.plain and args.format not in ("matlab", "all"):
+        raise UserError(f"--plain is for the MATLAB script: use it with --format matlab or "
+                        f"all, not --format {args.format}")  # fmt: skip
     result = export.load_result(args.run_dir)
     verdict = result["verdict"]
     if args.diff is not None:
