@@ -159,9 +159,9 @@ nav{background:#eef1f6;padding:.6em 2em;font-size:.88em;border-bottom:1px solid 
 nav a{margin-right:1.1em;color:#1d4fa0;text-decoration:none}
 h2{border-bottom:2px solid #1d2b45;padding-bottom:.2em;margin-top:1.8em}
 h3{margin-top:1.5em;color:#1d2b45}
-table{border-collapse:collapse;margin:.6em 0 1em;font-size:.85em;background:#fff;
+table{border-collapse:collapse;margin:.6em 0 1em;font-size:.8em;background:#fff;
  display:block;overflow-x:auto;max-width:100%}
-th,td{border:1px solid #d5dae3;padding:.25em .55em;text-align:left;vertical-align:top}
+th,td{border:1px solid #d5dae3;padding:.2em .4em;text-align:left;vertical-align:top}
 th{background:#e8ecf3;position:sticky;top:0}
 tr:nth-child(even) td{background:#f6f8fb}
 td.ok{color:#17692b;font-weight:600} td.flag{color:#a34a00;font-weight:600}
