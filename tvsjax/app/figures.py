@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
 
 from tvsjax._io import atomic_write
 
@@ -377,14 +376,6 @@ def curve_with_data_range_figure(
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=10)
     return fig
-
-
-def status_legend_lines(flag_names: Sequence[str] | None = None) -> list[Line2D]:
-    """Empty legend handles, one per status flag (for a figure legend listing statuses)."""
-    from tvsjax.app.statuses import STATUS_LEGEND
-
-    names = flag_names or list(STATUS_LEGEND)
-    return [Line2D([], [], ls="none", label=f"{n}: {STATUS_LEGEND[n]}") for n in names]
 
 
 # --- the file-writing functions (names and signatures as before) ---------------------------------
