@@ -422,3 +422,21 @@ def test_csv_trace_reads_units_in_headers_and_degrees(tmp_path):
     np.testing.assert_array_equal(tr.t, [0.015, 0.03])
     np.testing.assert_allclose(tr.delta, [np.pi / 2, -np.pi / 4])
     np.testing.assert_array_equal(tr.torque, [[1, 2, 3, 4], [5, 6, 7, 8]])
+
+
+def test_sensitivity_report(tmp_path):
+    """A `tvsjax sensitivity` directory as `sweep.write_sensitivities` writes it."""
+    d = tmp_path / "sens"
+    (d / "figures").mkdir(parents=True)
+    doc = {"source": "s.toml", "spec_hash": "h", "at": "center", "mode": "jacfwd",
+           "status": {"code": 48, "flags": "OFF_PATH|SPEED_NOT_HELD"}, "kpi_tol": 1e-9,
+           "point": {"plant.mass": 300.0}, "kpi_values": {"yaw_rms": 0.1},
+           "ranked": [{"kpi": "yaw_rms", "rank": 1, "parameter": "plant.mass",
+                       "derivative": 1e-4, "elasticity": 0.3}]}  # fmt: skip
+    (d / "sensitivities.json").write_text(json.dumps(doc))
+    assert report.detect(d) == "sensitivity"
+    p = _Page()
+    p.feed(report.to_html(report.build(d)))
+    assert p.table("kpi")["rows"] == [["yaw_rms", "1", "plant.mass", "0.0001", "0.3"]]
+    assert ["point: plant.mass", "300"] in p.table("item")["rows"]
+    assert ["status", "OFF_PATH, SPEED_NOT_HELD"] in p.table("item")["rows"]

@@ -1,12 +1,12 @@
 """`tvsjax report RUN_DIR`: one self-contained HTML page and a Markdown file per run directory.
 
-For a run directory of `tvsjax simulate`, `tvsjax tune` or `tvsjax sweep` (recognised by its
-files, `detect`), `build` collects the document as a list of blocks (headings, paragraphs,
-tables, figures); `to_html` renders them as ONE HTML file with the figures embedded as base64
-PNG (it opens anywhere, mails as one file), `to_markdown` as Markdown whose figures are PNG
-files next to it. `write_report` writes `report.html`, `report.md` and `figures/*.png` into
-`RUN_DIR/report/` (or `out`), assembled in a temporary directory and renamed into place; an
-existing report is replaced only with `force`.
+For a run directory of `tvsjax simulate`, `tvsjax tune`, `tvsjax sweep` or `tvsjax sensitivity`
+(recognised by its files, `detect`), `build` collects the document as a list of blocks
+(headings, paragraphs, tables, figures); `to_html` renders them as ONE HTML file with the
+figures embedded as base64 PNG (it opens anywhere, mails as one file), `to_markdown` as Markdown
+whose figures are PNG files next to it. `write_report` writes `report.html`, `report.md` and
+`figures/*.png` into `RUN_DIR/report/` (or `out`), assembled in a temporary directory and
+renamed into place; an existing report is replaced only with `force`.
 
 What a report holds:
 
@@ -25,6 +25,7 @@ What a report holds:
 - sweep: provenance, the swept parameters with ranges and units, status counts and legend,
   KPI statistics (min, median, max, over the OK points), sensitivities when present, and
   the sweep's figures.
+- sensitivity: the point, its KPI values and status, the ranked elasticities, the figures.
 
 Missing optional files (no time series, no baseline, no figures, an unfinished tuning run)
 are said in the report, never an error; a directory that is none of the three is a
@@ -54,10 +55,10 @@ from tvsjax.app.report.document import (
 )
 from tvsjax.app.report.reading import CsvTrace, detect
 from tvsjax.app.report.simulate_run import simulate_report
-from tvsjax.app.report.sweep_run import sweep_report
+from tvsjax.app.report.sweep_run import sensitivity_report, sweep_report
 from tvsjax.app.report.tune_run import tune_report
 
-KINDS = ("simulate", "tune", "sweep")
+KINDS = ("simulate", "tune", "sweep", "sensitivity")
 
 __all__ = [
     "KINDS",
@@ -87,8 +88,10 @@ def build(run_dir: str | os.PathLike, *, authority: bool = True, max_runs: int =
         simulate_report(d, rep, authority=authority, max_runs=max_runs)
     elif kind == "tune":
         tune_report(d, rep)
-    else:
+    elif kind == "sweep":
         sweep_report(d, rep)
+    else:
+        sensitivity_report(d, rep)
     return rep
 
 

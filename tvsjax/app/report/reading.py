@@ -26,7 +26,8 @@ def load_json(path: Path) -> Any:
 
 
 def detect(run_dir: str | os.PathLike) -> str:
-    """Which command wrote `run_dir`: "simulate", "tune" or "sweep" (by its files)."""
+    """Which command wrote `run_dir`: "simulate", "tune", "sweep" or "sensitivity" (by its
+    files)."""
     d = Path(run_dir)
     if not d.is_dir():
         raise UserError(f"{d}: no such run directory")
@@ -41,9 +42,12 @@ def detect(run_dir: str | os.PathLike) -> str:
         return "sweep"
     if isinstance(summary, dict) and "runs" in summary and "allocations" in summary:
         return "simulate"
+    if (d / "sensitivities.json").is_file():
+        return "sensitivity"
     raise UserError(
         f"{d}: not a tvsjax run directory (expected summary.json of 'tvsjax simulate', "
-        "result.json/checkpoint.json of 'tvsjax tune', or manifest.json of 'tvsjax sweep')"
+        "result.json/checkpoint.json of 'tvsjax tune', manifest.json of 'tvsjax sweep' or "
+        "sensitivities.json of 'tvsjax sensitivity')"
     )
 
 

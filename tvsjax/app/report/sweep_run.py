@@ -102,6 +102,13 @@ def sweep_report(d: Path, rep: Report) -> None:
                          str(good.size)])  # fmt: skip
         rep.add(Table(["KPI", "unit", "min", "median", "max", "OK points"], rows,
                       "over the points whose status is OK"))  # fmt: skip
+    _sensitivities(d, rep)
+    rep.add(Heading(2, "Figures"))
+    embed_pngs(d, rep, sorted((d / "figures").glob("*.png")) if (d / "figures").is_dir()
+                else [])  # fmt: skip
+
+
+def _sensitivities(d: Path, rep: Report) -> None:
     sens = load_json(d / "sensitivities.json")
     if isinstance(sens, dict) and sens.get("ranked"):
         rep.add(Heading(2, "Sensitivities"))
@@ -111,6 +118,24 @@ def sweep_report(d: Path, rep: Report) -> None:
                              for r in rows],
                       f"mode {sens.get('mode')}; elasticity e = (dK/K)/(dp/p) (bars of e, "
                       "not a one-at-a-time tornado)"))  # fmt: skip
+
+
+def sensitivity_report(d: Path, rep: Report) -> None:
+    """A `tvsjax sensitivity` directory: sensitivities.json (+ csv) and tornado figures."""
+    sens = load_json(d / "sensitivities.json") or {}
+    rep.add(Heading(2, "Provenance"))
+    rows = [[k, fmt(v) if not isinstance(v, str) else v] for k, v in sens.items()
+            if isinstance(v, (str, int, float))]  # fmt: skip
+    st = sens.get("status") or {}
+    flags = st.get("flags", "")  # sweep.status_flags: names joined by "|"
+    flags = flags.split("|") if isinstance(flags, str) else list(flags)
+    rows.append(["status", ", ".join(f for f in flags if f) or "–"])
+    rows += [[f"point: {k}", fmt(v)] for k, v in (sens.get("point") or {}).items()]
+    rows += [[f"KPI: {k}", fmt(v)] for k, v in (sens.get("kpi_values") or {}).items()]
+    rep.add(Table(["item", "value"], rows))
+    rep.add(Heading(2, "Statuses"))
+    rep.add(status_legend_table())
+    _sensitivities(d, rep)
     rep.add(Heading(2, "Figures"))
     embed_pngs(d, rep, sorted((d / "figures").glob("*.png")) if (d / "figures").is_dir()
                 else [])  # fmt: skip
