@@ -15,11 +15,12 @@ from pathlib import Path
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "report",
-        help="an HTML + Markdown report of a simulate, tune or sweep run directory",
-        description="Read a run directory written by 'tvsjax simulate', 'tvsjax tune' or "
-        "'tvsjax sweep' and write one self-contained HTML page (figures embedded) and a "
-        "Markdown file: KPI tables with units and deltas (TV vs no TV, tuned vs baseline), "
-        "the status legend, the figures, provenance. Default output: RUN_DIR/report/.",
+        help="an HTML + Markdown report of a simulate, tune, sweep or sensitivity run directory",
+        description="Read a run directory written by 'tvsjax simulate', 'tvsjax tune', "
+        "'tvsjax sweep' or 'tvsjax sensitivity' and write one self-contained HTML page "
+        "(figures embedded) and a Markdown file: KPI tables with units and deltas (TV vs "
+        "no TV, tuned vs baseline), the status legend, the figures, provenance. Default "
+        "output: RUN_DIR/report/.",
     )
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a tvsjax run directory")
     p.add_argument("--out", type=Path, default=None, help="output directory (default "
