@@ -1,1 +1,2 @@
-"""Application layer: figures, reports and run directories built on the library below."""
+"""The application layer: writing run directories of one-shot jobs, figures and reports, built
+on the studies below it and used by the command line above it."""

@@ -1,11 +1,18 @@
 """The `tvsjax` command.
 
-Each job lives in its own module and registers its subcommand here (`register(subparsers)`
-sets `func` on its parser). User mistakes raise `tvsjax.UserError`; `main` prints the message
-and exits with status 2, without a traceback.
+A thin layer: each subcommand's module in this package parses its flags, calls the library and
+prints (`register(subparsers)` sets `func` on its parser); the flags shared by several commands
+come from `tvsjax.cli.args`. User mistakes raise `tvsjax.UserError`; `main` prints the message
+(run-directory errors translated into this command's flags) and exits with status 2, without
+a traceback.
 
 float64: JAX enables it only globally, so the library never does. Subcommands that need it
 accept `--x64`, which `main` applies here, at the application entry point.
+
+Compilation cache: compiled programs are kept between runs in `~/.cache/tvsjax/jax` (or
+`$XDG_CACHE_HOME/tvsjax/jax`), so a repeated job does not compile again; `--no-compile-cache`
+or `TVSJAX_COMPILATION_CACHE=0` switches it off, `TVSJAX_COMPILATION_CACHE=DIR` moves it
+(`tvsjax._progress.enable_compilation_cache`).
 """
 
 from __future__ import annotations
@@ -19,12 +26,13 @@ from tvsjax._errors import UserError
 
 # (module, attribute) of each subcommand's `register` function, in --help order.
 _SUBCOMMANDS: tuple[str, ...] = (
-    "tvsjax._cli_tire",
-    "tvsjax._cli_simulate",
-    "tvsjax._cli_tune",
-    "tvsjax._cli_export",
-    "tvsjax._cli_sweep",
-    "tvsjax._cli_report",
+    "tvsjax.cli.tire",
+    "tvsjax.cli.simulate",
+    "tvsjax.cli.config",
+    "tvsjax.cli.tune",
+    "tvsjax.cli.export",
+    "tvsjax.cli.sweep",
+    "tvsjax.cli.report",
 )
 
 
@@ -44,6 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run JAX in float64 (slower; default float32). Applies to the whole command.",
     )
+    parser.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not keep compiled programs in the user cache (~/.cache/tvsjax/jax; "
+        "or set TVSJAX_COMPILATION_CACHE=0)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for modname in _SUBCOMMANDS:
@@ -59,8 +73,18 @@ def main(argv: list[str] | None = None) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    if not args.no_compile_cache:
+        from tvsjax._progress import enable_compilation_cache
+
+        enable_compilation_cache()
+    from tvsjax.cli.args import run_dir_message
+    from tvsjax.rundir import RunDirError
+
     try:
         rc = args.func(args)
+    except RunDirError as exc:
+        print(f"tvsjax {args.command}: error: {run_dir_message(exc, args)}", file=sys.stderr)
+        return 2
     except UserError as exc:
         print(f"tvsjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -70,5 +94,3 @@ def main(argv: list[str] | None = None) -> int:
     return int(rc or 0)
 
 
-if __name__ == "__main__":
-    sys.exit(main())

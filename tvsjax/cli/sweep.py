@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from tvsjax._errors import UserError
+from tvsjax.cli.args import add_progress_arg, add_run_dir_args, mode_of, positive_int
 
 
 def register(subparsers) -> None:
@@ -30,7 +31,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("spec", nargs="?", type=Path, help="sweep spec (TOML)")
     p.add_argument("--example", action="store_true", help="print (or --out) an example spec")
-    p.add_argument("--out", type=Path, help="run directory (default: runs/sweep_<spec name>)")
+    add_run_dir_args(p, out_help="run directory (default: runs/sweep_<spec name>; with "
+                     "--example: a file for the example spec)", required=False, resume=True,
+                     force=True)  # fmt: skip
     p.add_argument(
         "--backend",
         choices=("local", "ray"),
@@ -44,22 +47,20 @@ def register(subparsers) -> None:
         help="Ray cluster to join (HOST:PORT of the head, ray://HOST:10001, or "
         "auto); default: start a local Ray with workers x cpus-per-worker CPUs",
     )
-    p.add_argument("--workers", type=int, default=2, help="Ray actors (default 2)")
-    p.add_argument("--cpus-per-worker", type=float, default=1.0, help="Ray num_cpus per actor")
-    p.add_argument("--gpus-per-worker", type=float, default=0.0, help="Ray num_gpus per actor")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="Ray actors (default 2; --backend ray only)")  # fmt: skip
+    p.add_argument("--cpus-per-worker", type=float, default=None,
+                   help="Ray num_cpus per actor (default 1)")  # fmt: skip
+    p.add_argument("--gpus-per-worker", type=float, default=None,
+                   help="Ray num_gpus per actor (default 0)")  # fmt: skip
     p.add_argument(
         "--cache-dir",
         help="persistent JAX compilation cache of the Ray actors "
         "(default $TVSJAX_JAX_CACHE or ~/.cache/tvsjax/jax on each node)",
     )
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the sweep in --out (same spec), skipping finished chunks",
-    )
     p.add_argument("--check", action="store_true", help="validate the spec and exit")
     p.add_argument("--no-figures", action="store_true", help="do not write the figures")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_arg(p)
     p.set_defaults(func=_sweep)
 
     s = subparsers.add_parser(
@@ -92,6 +93,9 @@ def _sweep(args) -> int:
     from tvsjax._io import write_text
 
     if args.example:
+        if args.spec is not None or args.check:
+            raise UserError("--example prints the example spec and takes no SPEC or --check; "
+                            "write it with --example --out FILE, then check that file")  # fmt: skip
         if args.out is None:
             sys.stdout.write(sw.EXAMPLE_SPEC)
         else:
@@ -100,6 +104,29 @@ def _sweep(args) -> int:
         return 0
     if args.spec is None:
         raise UserError("give a sweep spec (TOML), or --example to print one")
+    mode = mode_of(args)
+    if args.backend == "ray":
+        cpus = 1.0 if args.cpus_per_worker is None else args.cpus_per_worker
+        gpus = 0.0 if args.gpus_per_worker is None else args.gpus_per_worker
+        if not cpus > 0 or not gpus >= 0:
+            raise UserError(f"--cpus-per-worker must be > 0 and --gpus-per-worker >= 0, got "
+                            f"{cpus:g} and {gpus:g}")  # fmt: skip
+        backend = sw.RayBackend(
+            address=args.ray_address,
+            workers=2 if args.workers is None else args.workers,
+            num_cpus=cpus,
+            num_gpus=gpus,
+            cache_dir=args.cache_dir,
+        )
+    else:
+        for flag, v in (("--ray-address", args.ray_address), ("--workers", args.workers),
+                        ("--cpus-per-worker", args.cpus_per_worker),
+                        ("--gpus-per-worker", args.gpus_per_worker),
+                        ("--cache-dir", args.cache_dir)):  # fmt: skip
+            if v is not None:
+                raise UserError(f"{flag} needs --backend ray (the local backend runs in this "
+                                "process, on its JAX devices)")  # fmt: skip
+        backend = sw.LocalBackend()
     spec = sw.load_spec(args.spec)
     print(
         f"{args.spec}: {spec.design} design, {spec.n} points x {len(spec.parameters)} "
@@ -112,23 +139,12 @@ def _sweep(args) -> int:
             print(f"  {p.name}: [{p.lo:g}, {p.hi:g}] {p.unit} {p.scale}")
         return 0
     out = args.out if args.out is not None else Path("runs") / f"sweep_{args.spec.stem}"
-    if args.backend == "ray":
-        backend = sw.RayBackend(
-            address=args.ray_address,
-            workers=args.workers,
-            num_cpus=args.cpus_per_worker,
-            num_gpus=args.gpus_per_worker,
-            cache_dir=args.cache_dir,
-        )
-    else:
-        if args.ray_address is not None:
-            raise UserError("--ray-address needs --backend ray")
-        backend = sw.LocalBackend()
     res = sw.run_sweep(
         spec,
         out,
         backend=backend,
-        resume=args.resume,
+        resume=mode == "resume",
+        force=mode == "force",
         progress=not args.no_progress,
         figures=not args.no_figures,
     )
