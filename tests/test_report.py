@@ -137,6 +137,8 @@ def summary(sim_run):
 def test_report_files_and_self_contained_html(sim_run, page):
     files = {p.name for p in (sim_run / "report").iterdir()}
     assert files == {"report.html", "report.md", "report.json", "figures"}
+    manifest = json.loads((sim_run / "manifest.json").read_text())
+    assert report.detect(sim_run) == manifest["kind"] == "simulate"
     # self-contained: no reference to anything outside the page
     assert all(u.startswith("data:image/png;base64,") or u.startswith("#") for u in page.urls)
     for src in page.images:
@@ -147,7 +149,7 @@ def test_report_files_and_self_contained_html(sim_run, page):
     h2 = [t for h, t in page.headings if h == "h2"]
     assert h2 == ["Provenance", "Statuses", "Overview: did torque vectoring help?",
                   "Yaw-moment authority of torque vectoring", "Scenarios",
-                  "Allocation step codes"]  # fmt: skip
+                  "Allocation step codes", "Run directory manifest"]  # fmt: skip
     h3 = [t for h, t in page.headings if h == "h3"]
     assert h3 == [
         f"{n} ({k})"

@@ -92,7 +92,26 @@ def build(run_dir: str | os.PathLike, *, authority: bool = True, max_runs: int =
         sweep_report(d, rep)
     else:
         sensitivity_report(d, rep)
+    _manifest(d, rep)
     return rep
+
+
+def _manifest(d: Path, rep: Report) -> None:
+    """The run directory's `tvsjax.rundir` manifest (kind, job hash, dates, provenance)."""
+    from tvsjax.rundir import read_manifest
+
+    m = read_manifest(d)
+    if m is None:
+        return
+    rows = []
+    for k, v in m.items():
+        if isinstance(v, dict):
+            rows += [[f"{k}: {kk}", fmt(vv) if not isinstance(vv, str) else vv]
+                     for kk, vv in v.items() if not isinstance(vv, (dict, list))]  # fmt: skip
+        elif not isinstance(v, list):
+            rows.append([k, "–" if v is None else (v if isinstance(v, str) else fmt(v))])
+    rep.add(Heading(2, "Run directory manifest"))
+    rep.add(Table(["item", "value"], rows, "manifest.json (tvsjax.rundir)"))
 
 
 def write_report(run_dir: str | os.PathLike, out: str | os.PathLike | None = None, *,

@@ -26,11 +26,21 @@ def load_json(path: Path) -> Any:
 
 
 def detect(run_dir: str | os.PathLike) -> str:
-    """Which command wrote `run_dir`: "simulate", "tune", "sweep" or "sensitivity" (by its
-    files)."""
+    """Which command wrote `run_dir`: "simulate", "tune", "sweep" or "sensitivity", from the
+    `kind` of its `tvsjax.rundir` manifest, or (run directories written before the manifest)
+    by its files."""
+    from tvsjax.rundir import read_manifest
+
     d = Path(run_dir)
     if not d.is_dir():
         raise UserError(f"{d}: no such run directory")
+    manifest = read_manifest(d)  # tvsjax.rundir: every job's manifest.json names its kind
+    if manifest is not None:
+        kind = manifest.get("kind")
+        if kind in ("simulate", "tune", "sweep", "sensitivity"):
+            return kind
+        raise UserError(f"{d}: a {kind!r} run; tvsjax report reads simulate, tune, sweep "
+                        "and sensitivity runs")  # fmt: skip
     summary = load_json(d / "summary.json")
     if (
         (d / "result.json").is_file()
