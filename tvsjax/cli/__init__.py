@@ -34,6 +34,7 @@ _SUBCOMMANDS: tuple[str, ...] = (
     "tvsjax.cli.sweep",
     "tvsjax.cli.criteria",
     "tvsjax.cli.estimate_friction",
+    "tvsjax.cli.report",
 )
 
 
