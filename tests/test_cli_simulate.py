@@ -167,7 +167,7 @@ def test_existing_out_refused_then_forced(run_dir, tmp_path, capsys):
 
 
 def test_quick_run_and_failure_leaves_nothing(tmp_path, monkeypatch, capsys):
-    from tvsjax import plots
+    from tvsjax.app import figures as plots
 
     out = tmp_path / "quick"
     argv = ["simulate", "--manoeuvre", "constant_velocity_turn", "--arg", "speed=[9, 15]",

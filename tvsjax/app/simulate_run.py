@@ -9,7 +9,7 @@
   time-series columns.
 - `timeseries/<name>.csv` (and `timeseries/baseline/<name>.csv`): t and every `Trace` field,
   per-wheel fields as `<field>_fl`, `_fr`, `_rl`, `_rr`, up to the manoeuvre's end.
-- `figures/<name>/*.png`: `tvsjax.plots.all_figures`; with a baseline the path and yaw-rate
+- `figures/<name>/*.png`: `tvsjax.app.figures.all_figures`; with a baseline the path and yaw-rate
   figures overlay TV and no-TV.
 
 The directory is a staged `RunDir`: opened (and so validated) before anything is simulated,
@@ -138,7 +138,7 @@ def timeseries_csv(tr) -> str:
 
 
 def _figures(name: str, tr, base_tr, outdir: Path) -> list[str]:
-    from tvsjax import plots
+    from tvsjax.app import figures as plots
 
     outdir.mkdir(parents=True, exist_ok=True)
     files = plots.all_figures(name, tr, outdir)
