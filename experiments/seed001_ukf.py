@@ -42,6 +42,7 @@ def manoeuvres(smoke: bool):
 def run(smoke: bool, seeds: int = 2) -> dict:
     from tvsjax import simulate as sim
     from tvsjax.criteria import channels as ch
+    from tvsjax.criteria.report import ukf_inputs
     from tvsjax.estimation import ukf
 
     ms = manoeuvres(smoke)
@@ -59,7 +60,7 @@ def run(smoke: bool, seeds: int = 2) -> dict:
             truth.append(tr)
     batch = ch.pad(logs)
     cfg = ukf.UKFConfig.per22()
-    inp = jax.vmap(ukf.inputs_from_log)(batch)
+    inp = jax.vmap(ukf_inputs)(batch)
     t1 = time.perf_counter()
     est = jax.block_until_ready(ukf.run_batch(cfg, inp))
     t_ukf = time.perf_counter() - t1

@@ -32,7 +32,7 @@ import numpy as np
 from tvsjax._errors import UserError
 from tvsjax._io import atomic_write
 from tvsjax.criteria import metrics as M
-from tvsjax.criteria.channels import Log
+from tvsjax.criteria.channels import Log, require
 from tvsjax.criteria.evaluate import KIND_CRITERIA, Car, axle_quantities, evaluate, road_wheel_angle
 from tvsjax.rundir import RunDir
 
@@ -50,13 +50,23 @@ class RunInput:
     notes: list[str] = field(default_factory=list)
 
 
+def ukf_inputs(log: Log):
+    """`tvsjax.estimation.ukf.UKFInput` from a `Log` (needs t, steer_wheel, r, vx, ax, ay;
+    a `UserError` names a missing channel)."""
+    from tvsjax.estimation import ukf
+
+    require(log, ("steer_wheel", "r", "vx", "ax", "ay"), "ukf")
+    return ukf.UKFInput(t=log.t, steer_wheel=log.steer_wheel, r=log.r, vx=log.vx, ax=log.ax,
+                        ay=log.ay, valid=log.valid)  # fmt: skip
+
+
 def with_estimates(log: Log, config=None) -> Log:
     """Fill `vy`, `alpha`, `fy`, `fz` of a log that lacks them from the UKF
     (`tvsjax.estimation.ukf`, PER22 configuration unless `config`): v_y = V sin β."""
     from tvsjax.estimation import ukf
 
     cfg = ukf.UKFConfig.per22() if config is None else config
-    est = ukf.run_jit(cfg, ukf.inputs_from_log(log))
+    est = ukf.run_jit(cfg, ukf_inputs(log))
     x = est.x
     import equinox as eqx
 

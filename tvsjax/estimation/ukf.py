@@ -256,22 +256,6 @@ class UKFResult(eqx.Module):
         return self.x[..., 3:7]
 
 
-def inputs_from_log(log) -> UKFInput:
-    """`UKFInput` from a `tvsjax.criteria.Log` (needs t, steer_wheel, r, vx, ax, ay)."""
-    from tvsjax.criteria.channels import require
-
-    require(log, ("steer_wheel", "r", "vx", "ax", "ay"), "ukf")
-    return UKFInput(
-        t=log.t,
-        steer_wheel=log.steer_wheel,
-        r=log.r,
-        vx=log.vx,
-        ax=log.ax,
-        ay=log.ay,
-        valid=log.valid,
-    )
-
-
 # --- model --------------------------------------------------------------------------------------
 
 
