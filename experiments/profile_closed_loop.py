@@ -112,8 +112,8 @@ def _stage(name, f, args, batch, repeats, scale=1.0, carried=None, iters=8):
 
     FLOPs and bytes: XLA's cost analysis of ONE call. Time: `iters` calls inside a `lax.scan`,
     as in the loop, with a scalar carry added to every float leaf of the `carried` arguments
-    (default: all) and fed back from the outputs (x 0), so no call can be hoisted out of the
-    scan or skipped; the per-iteration time excludes dispatch and transfer overheads.
+    (default: all) and fed back from all outputs (x 0), so no call can be hoisted out of the
+    scan and no output is dead code; the per-iteration time excludes dispatch overheads.
     """
     jf = jax.jit(f)
     compiled = jf.lower(*args).compile()
@@ -129,8 +129,10 @@ def _stage(name, f, args, batch, repeats, scale=1.0, carried=None, iters=8):
         def body(eps, _):
             aa = [perturb(x, eps) if i in carried else x for i, x in enumerate(a)]
             out = f(*aa)
-            first = [x for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.floating)][0]
-            return 0.0 * jnp.mean(first), None
+            used = [
+                jnp.mean(x) for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.floating)
+            ]
+            return 0.0 * sum(used), None  # every output is used: nothing is dead code
 
         return jax.lax.scan(body, jnp.zeros(()), None, length=iters)[0]
 
