@@ -220,3 +220,13 @@ def test_frozen_jacobian_gradient_is_a_descent_quality_approximation(x64):
         assert g[i] == pytest.approx(fd[i], rel=0.05, abs=1e-9), name
     cos = float(np.dot(g, fd) / (np.linalg.norm(g) * np.linalg.norm(fd)))
     assert cos > 0.999, cos
+
+
+def test_chunked_batch_matches_one_vmap():
+    # SimConfig.chunk: a loop over chunks inside the compiled call (2 + remainder 1 here)
+    scs = sim.stack_scenarios([sim.Scenario.default(m) for m in _manoeuvres()[:3]])
+    a = sim.simulate_batch(scs, sim.SimConfig(duration=0.06))
+    b = sim.simulate_batch(scs, sim.SimConfig(duration=0.06, chunk=2))
+    for x, y in zip(jax.tree.leaves(a.final_plant), jax.tree.leaves(b.final_plant), strict=True):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-5)
+    assert np.array_equal(np.asarray(a.status), np.asarray(b.status))

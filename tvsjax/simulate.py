@@ -91,6 +91,11 @@ class SimConfig(eqx.Module):
     - `record_allocation`: also return every controller step's allocation problem
       (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
+    - `chunk`: `simulate_batch` runs batches larger than this as a loop over chunks of this
+      many scenarios inside the one compiled call (`jax.lax.map` with `batch_size`), which
+      keeps the working set in cache at large batches; 0 (default) = one vmap over the batch.
+      Per-scenario results agree with the unchunked call to float rounding (XLA vectorises
+      the two shapes differently).
     """
 
     duration: float = eqx.field(static=True, default=10.0)
@@ -101,6 +106,7 @@ class SimConfig(eqx.Module):
     checkpoint: bool = eqx.field(static=True, default=True)
     record_allocation: bool = eqx.field(static=True, default=False)
     allocator: AllocatorConfig = AllocatorConfig()
+    chunk: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
         if not (self.duration > 0 and math.isfinite(self.duration)):
@@ -109,6 +115,8 @@ class SimConfig(eqx.Module):
             raise ValueError(f"SimConfig.delay must be >= 0 s, got {self.delay}")
         if self.decimate < 1:
             raise ValueError(f"SimConfig.decimate must be >= 1, got {self.decimate}")
+        if self.chunk < 0:
+            raise ValueError(f"SimConfig.chunk must be >= 0 (0 = no chunking), got {self.chunk}")
         if len(self.noise) != 4 or any(s < 0 for s in self.noise):
             raise ValueError(f"SimConfig.noise must be 4 standard deviations >= 0: {self.noise}")
 
@@ -339,9 +347,13 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
 
 @eqx.filter_jit
 def simulate_batch(scenarios: Scenario, config: SimConfig | None = None) -> SimResult:
-    """Simulate a batch of scenarios (leading axis on every leaf) in one compiled call."""
+    """Simulate a batch of scenarios (leading axis on every leaf) in one compiled call
+    (`SimConfig.chunk` > 0: as a loop over chunks of that many scenarios)."""
     if config is None:
         config = SimConfig()
+    n = jax.tree.leaves(scenarios)[0].shape[0]
+    if 0 < config.chunk < n:
+        return jax.lax.map(lambda s: simulate(s, config), scenarios, batch_size=config.chunk)
     return jax.vmap(lambda s: simulate(s, config))(scenarios)
 
 
