@@ -6,10 +6,12 @@ substeps) and the KPI share of the run. Each stage is jitted ALONE, vmapped over
 representative inputs (the state of a short closed-loop run of the benchmark's mixed manoeuvre
 set), and
 
-- FLOPs and bytes come from XLA's cost analysis of that stage. None of the stage programs
-  contains a loop (checked: the HLO is searched for `while`), so the count is honest; the plant
-  step's count is the substep's times `n_substeps` plus the end-of-step part, the KPIs' count
-  is per run divided by the number of periods. The whole loop's own cost analysis (which
+- FLOPs and bytes come from XLA's cost analysis of that stage (one call, so no scan body is
+  counted once for many trips): the plant step's count is the substep's times `n_substeps`
+  plus the end-of-step part, the KPIs' count is per run divided by the number of periods.
+  The column "loop" says where a stage program still holds a `while` (checked in the HLO):
+  the driver's and KPIs' `searchsorted` binary searches (~8 trips of a few compares, counted
+  once: a negligible undercount). The whole loop's own cost analysis (which
   counts the scan body once, and the substep scan inside it once) is printed next to the
   honest total to show the size of that undercount.
 - time: each stage runs 8 times inside a `lax.scan` (its inputs perturbed by the carry, so
@@ -343,13 +345,13 @@ def print_table(rep):
         f"batch {rep['batch']}, {rep['periods']} periods, {rep['n_substeps']} substeps, "
         f"backend {jax.default_backend()}"
     )
-    print(f"{'stage':66s} {'kFLOP':>8s} {'transc':>7s} {'kB':>8s} {'us':>8s} {'time %':>6s}")
+    print(f"{'stage':66s} {'kFLOP':>8s} {'transc':>7s} {'kB':>8s} {'us':>8s} {'time %':>6s} loop")
     tot = rep["sum_of_stages"]
     for r in rep["stages"]:
         print(
             f"{r['stage']:66s} {r['flops'] / 1e3:8.2f} {r['transcendentals']:7.0f} "
             f"{r['bytes'] / 1e3:8.2f} {r['time_us']:8.3f} "
-            f"{100 * r['time_us'] / tot['time_us']:6.1f}"
+            f"{100 * r['time_us'] / tot['time_us']:6.1f} {'yes' if r['has_loop'] else ''}"
         )
     print(
         f"{'sum of stages':66s} {tot['flops'] / 1e3:8.2f} {tot['transcendentals']:7.0f} "

@@ -38,12 +38,13 @@ def test_profile_closed_loop_smoke(tmp_path):
     # shares bench_closed_loop --smoke's compiled loop (same batch, duration and config)
     rep = _load("profile_closed_loop").main(["--out", str(tmp_path), "--smoke"])
     stages = {r["stage"]: r for r in rep["stages"]}
-    assert len(stages) == 7
-    # honest counts: no stage program hides a loop whose body XLA would count once, except
-    # the plant step, whose substep scan is multiplied out (n_substeps x one substep)
+    assert len(stages) == 6
     for name, r in stages.items():
         assert r["flops"] > 0 or name.startswith("controller: rest"), name
-        assert not r["has_loop"] or name.startswith("plant"), name
+    # honest counts: the tire estimates and the allocator are loop-free programs (XLA's count
+    # is exact); the plant's substep scan is multiplied out (n_substeps x one substep)
+    assert not stages["controller: tire estimates (Fy, Fx,max)"]["has_loop"]
+    assert not stages["controller: allocator (solve)"]["has_loop"]
     plant = next(r for n, r in stages.items() if n.startswith("plant"))
     assert plant["flops"] >= rep["n_substeps"] * rep["plant_substep_alone"]["flops"] / 1.0001
     assert rep["assumed_peak_gflops"] > 0 and rep["achieved_gflops"] > 0
