@@ -46,7 +46,8 @@ def test_profile_closed_loop_smoke(tmp_path):
     assert not stages["controller: tire estimates (Fy, Fx,max)"]["has_loop"]
     assert not stages["controller: allocator (solve)"]["has_loop"]
     plant = next(r for n, r in stages.items() if n.startswith("plant"))
-    assert plant["flops"] >= rep["n_substeps"] * rep["plant_substep_alone"]["flops"] / 1.0001
+    # "plant_substep_alone" is already n_substeps x one substep; the step adds its outputs
+    assert plant["flops"] >= rep["plant_substep_alone"]["flops"] > 0
     assert rep["assumed_peak_gflops"] > 0 and rep["achieved_gflops"] > 0
     assert (tmp_path / "profile_closed_loop.json").exists()
 
