@@ -208,7 +208,7 @@ def _static_value(section: str, name: str, v: Any) -> Any:
     if name == "n_substeps":
         return integer(v, key, 1)
     if name == "integrator":
-        from tvsjax.dynamics import INTEGRATORS
+        from tvsjax.integrators import INTEGRATORS
 
         if v not in INTEGRATORS:
             raise UserError(f"{key} = {v!r}: choose one of {', '.join(INTEGRATORS)}")
