@@ -13,7 +13,7 @@ ANY true μ that scales all wheels alike.
 The epigraph problem, for one vehicle (scaled units: torques by T_s = 25 N·m, forces by
 F_s = 875 N, the yaw and power rows by their largest coefficient, as in `allocator`):
 
-    minimise    z  +  ρ_F (f⁺ + f⁻)  +  ρ_M (m⁺ + m⁻)  +  (ε/2) Σ t_i²  +  (δ/2) z²
+    minimise    κ z  +  ρ_F (f⁺ + f⁻)  +  ρ_M (m⁺ + m⁻)  +  (ε/2) Σ t_i²  +  (δ/2) z²
     subject to  Σ c_i t_i − f⁺ + f⁻ = F_d                   demanded force (elastic)
                 Σ a_i t_i − m⁺ + m⁻ = b                     yaw equality of TVS_SPEC 7 (elastic)
                 lb ≤ t ≤ ub,  P_lo ≤ Σ p_i t_i ≤ P_hi       TVS_SPEC 7 bounds and power row
@@ -23,16 +23,25 @@ F_s = 875 N, the yaw and power rows by their largest coefficient, as in `allocat
 * **x-only** (`combined=False`): θ = {0}, i.e. |c_i t_i| ≤ z cap_i (two rows per wheel).
 * **combined**: θ ∈ {0, π/8, π/4, 3π/8, π/2}; the polygon is the tangent outer approximation
   of the circle, so the reported z is at most a factor 1/cos(π/16) = 1.0196 below the true
-  combined utilisation (and never above it). **Decision:** an LP, so the exact path stays a
-  qpsolvers LP/QP (qpsolvers has no SOCP), and the error bound is explicit.
+  combined utilisation (and never above it); |F_y,i| is clipped to 0.99·cap_i (a lateral
+  estimate beyond the capacity would fix z by itself). **Decision:** an LP, so the exact path
+  stays a qpsolvers LP/QP (qpsolvers has no SOCP), and the error bound is explicit.
+  **Limitation** (measured): where one wheel's lateral estimate alone pins z, the other
+  torques are set by the regularisation only and float32 may lose them (2 of 400 random
+  problems off by 0.6 and 20 N·m, one flagged FAILED); the x-only variant has no such case.
+  κ = Σ cap_i / F_s weights z by the total capacity: κ z is the peak utilisation in force
+  units, so the force row's multiplier is 1 (scaled) when no bound is active, for any μ·F_z.
 * **Infeasible demand**: the force and yaw equalities are elastic, with exact L1 penalties
   ρ_F = `force_penalty`, ρ_M = `yaw_penalty`. Whenever the demand can be met with multipliers
   below the penalties (met exactly: exact-penalty theorem) it is met; otherwise the residual is
   the smallest weighted violation, and the status says FORCE_RELAXED / YAW_RELAXED.
-  **Decision:** ρ_M = 30 > ρ_F = 10 (yaw before force, as PER's lexicographic order of
-  TVS_SPEC 7), in scaled units: the demand is given up only where its last F_s/ρ_F = 87.5 N
-  would cost more than 100 % of peak utilisation, i.e. only where it is (nearly) infeasible.
-  `yaw_penalty = 0` frees the yaw moment (the "no yaw controller" variant).
+  **Decision:** ρ_F = 2, ρ_M = 5 (yaw before force, as PER's lexicographic order of
+  TVS_SPEC 7): the force demand is given up only where bounds make its last newton cost more
+  than twice the unbounded price (i.e. where it is infeasible or nearly so). Larger penalties
+  are exact in more cases but the multipliers (~ρ) enter the barrier matrix as λ²/μ, and with
+  ρ = 10/30 float32 lost the torques on 1 of 300 random problems (4.2 N·m); with 2/5 the worst
+  gap is 2e-5 N·m (measured, see below). `yaw_penalty = 0` frees the yaw moment (the "no yaw
+  controller" variant).
 * **Regularisation**: (ε/2)Σt² (ε = `weight`, default 1e-2) makes the torques unique (the
   min-max optimum leaves every wheel that is not the most utilised free) and continuous in
   the data, choosing the least copper loss among (nearly) min-max allocations; δ = 1e-6 fixes
@@ -125,8 +134,8 @@ class SlipMinConfig(eqx.Module):
     """
 
     weight: ArrayLike = 1e-2
-    force_penalty: ArrayLike = 10.0
-    yaw_penalty: ArrayLike = 30.0
+    force_penalty: ArrayLike = 2.0
+    yaw_penalty: ArrayLike = 5.0
     combined: bool = eqx.field(static=True, default=False)
     iterations: int = eqx.field(static=True, default=30)
     mu_min: float = eqx.field(static=True, default=1e-10)
@@ -274,7 +283,9 @@ def _qp(prob: SlipMinProblem, cfg: SlipMinConfig) -> _QP:
     pw = jnp.maximum(phi - plo, _MIN_WIDTH)
     plo, phi = pcen - 0.5 * pw, pcen + 0.5 * pw
     cap = prob.cap / FORCE_SCALE
-    fy = jnp.abs(prob.fy) / FORCE_SCALE
+    # a tire cannot carry more lateral force than its capacity: |F_y| is clipped to 0.99 cap
+    # (else z is fixed by one wheel's lateral estimate and the problem degenerates)
+    fy = jnp.minimum(jnp.abs(prob.fy), 0.99 * prob.cap) / FORCE_SCALE
 
     z4 = jnp.zeros(4, dt)
     eye = jnp.eye(4, dtype=dt)
@@ -292,17 +303,18 @@ def _qp(prob: SlipMinProblem, cfg: SlipMinConfig) -> _QP:
     rhs.append(phi)
     rows.append(row(-p))
     rhs.append(-plo)
+    # utilisation rows divided by cap_i (same constraints, rows of O(1) in z)
     for th in _angles(cfg.combined):
         ct, st = math.cos(th), math.sin(th)
         for i in range(4):
             if ct > 1e-12:
                 for sgn in (1.0, -1.0):
-                    rows.append(jnp.concatenate([sgn * ct * c[i] * eye[i], -cap[i:i + 1],
-                                                 jnp.zeros(4, dt)]))
-                    rhs.append(-st * fy[i])
+                    rows.append(jnp.concatenate([sgn * ct * (c[i] / cap[i]) * eye[i],
+                                                 -jnp.ones((1,), dt), jnp.zeros(4, dt)]))
+                    rhs.append(-st * fy[i] / cap[i])
             else:
-                rows.append(jnp.concatenate([z4, -cap[i:i + 1], jnp.zeros(4, dt)]))
-                rhs.append(-fy[i])
+                rows.append(jnp.concatenate([z4, -jnp.ones((1,), dt), jnp.zeros(4, dt)]))
+                rhs.append(-fy[i] / cap[i])
     for j in range(5):  # z, f+, f-, m+, m- >= 0
         v = jnp.zeros(9, dt).at[4 + j].set(-1.0)
         rows.append(v)
@@ -318,7 +330,9 @@ def _qp(prob: SlipMinProblem, cfg: SlipMinConfig) -> _QP:
     H = jnp.concatenate([jnp.full((4,), 1.0, dt) * eps, jnp.full((5,), 1e-6, dt)])
     rf = jnp.asarray(cfg.force_penalty, dt)
     rm = jnp.asarray(cfg.yaw_penalty, dt)
-    q = jnp.concatenate([z4, jnp.ones((1,), dt), jnp.stack([rf, rf, rm, rm])])
+    # z weighted by the total capacity (scaled): the force row's multiplier is then 1 in the
+    # unbounded case, whatever the capacity, so the penalties mean the same for every problem
+    q = jnp.concatenate([z4, jnp.sum(cap)[None], jnp.stack([rf, rf, rm, rm])])
     status = (jnp.where(pow_relaxed, int(SlipMinStatus.POWER_RELAXED), 0)
               | jnp.where(jnp.any(conflict), int(SlipMinStatus.BOUNDS_CONFLICT), 0))
     return _QP(H=H, q=q, E=E, e=e, G=G, h=h, ya=ya, pa=pa, lb=lb, ub=ub, status=status)
@@ -353,7 +367,11 @@ def _max_step(v, dv):
 def _ipm(qp: _QP, iterations: int, mu_min: float):
     n, m = qp.H.shape[0], qp.h.shape[0]
     dt = qp.H.dtype
-    x = jnp.zeros(n, dt).at[4].set(1.0)
+    # start: torques nearest zero in the box, z above every utilisation row's need there
+    t0 = jnp.clip(jnp.zeros(4, dt), qp.lb, qp.ub)
+    x = jnp.zeros(n, dt).at[:4].set(t0)
+    need = jnp.max(qp.G[:, :4] @ t0 - qp.h)  # rows' violation at z = 0 (utilisation rows)
+    x = x.at[4].set(1.0 + jnp.maximum(need, 0.0))
     nu = jnp.zeros(2, dt)
     s = jnp.maximum(qp.h - qp.G @ x, 1.0)
     lam = jnp.ones(m, dt)

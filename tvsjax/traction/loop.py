@@ -103,8 +103,9 @@ class LoopScenario(eqx.Module):
 
 class LoopTrace(eqx.Module):
     """Per controller period (time axis first): t, x, y, psi, vx, r, distance [SI]; omega (4,)
-    wheel speeds [rad/s]; slip (4,) plant (SAE) slip ratio; slip_est (4,); v_est; torque (4,) [N·m]; cap (4,); ub (4,); util (4,)
-    plant utilisation |F|/(μF_z); e_batt [J]; pedal; status (allocator flags)."""
+    wheel speeds [rad/s]; slip (4,) plant (SAE) slip ratio; slip_est (4,); v_est; torque (4,)
+    [N·m]; cap (4,); ub (4,); util (4,) plant utilisation |F|/(μF_z); e_batt [J]; pedal;
+    status (allocator flags)."""
 
     t: Array
     x: Array
@@ -196,7 +197,8 @@ def run_loop(sc: LoopScenario, duration: float,
         cap_y = jnp.maximum(_tire.muy(pp.tire, pout.fz) * pp.mu_road * pout.fz, 1.0)
         util = safe_norm(pout.fx / cap_x, pout.fy / cap_y)
         rec = LoopTrace(t=t + period, x=ps_new.x, y=ps_new.y, psi=ps_new.psi, vx=ps_new.vx,
-                        r=ps_new.r, distance=dist, omega=ps_new.omega, slip=pout.slip, slip_est=tout.slip,
+                        r=ps_new.r, distance=dist, omega=ps_new.omega, slip=pout.slip,
+                        slip_est=tout.slip,
                         v_est=tout.v_est, torque=torque, cap=cap, ub=ub, util=util,
                         e_batt=ps_new.e_batt, pedal=d, status=status)
         return (ps_new, cs, ds, ts, torque, dist), rec

@@ -1,0 +1,346 @@
+"""Seed 002 traction-control concepts compared on the PER22 car (closed loop), slip-min
+allocation parity, and a tuning hook for the SRC gains.
+
+    python3 experiments/seed002_traction_compare.py --out runs/seed002_compare [--smoke]
+    python3 experiments/seed002_traction_compare.py --parity 2000 --out runs/seed002_parity
+    python3 experiments/seed002_traction_compare.py --tune 6 --out runs/seed002_tune
+
+**Comparison** (`tvsjax.traction.loop`: driver → PER controller → traction cap → allocation →
+plant, one compiled, vmapped call for every scenario × variant). Scenarios, full pedal for
+`--duration` s (3 s):
+
+* `low_mu`: launch from rest, road friction × 0.5 on every wheel;
+* `split_mu`: launch from rest, left wheels × 0.3, right × 1.0, path-following driver on a
+  straight line (yaw disturbance);
+* `mu_step`: launch from rest, dry → wet (× 0.45) at t = 1.5 s (the μ step is the loop's
+  per-wheel friction leaf switched at `t_mu_step`; the plant's road surfaces being added
+  elsewhere are not needed);
+* `corner`: corner exit at the limit: 20 m right-hand circle entered at 10 m/s, full pedal;
+* `corner_part`: the same at 40 % pedal (a demand the car can meet: the case where
+  slip-min allocation has freedom; at full pedal it gives the same maximal force as PER's LP).
+
+Variants: PER's T_SL limit alone (`none`), SRC, SMC, MFC, MTTE (drive-torque caps into PER's
+allocation) and slip-minimisation allocation (`slipmin`), each with PER's yaw controller
+(LP with the yaw row) and without (equal split / slip-min with free yaw).
+
+KPIs: distance [m] and speed [m/s] at the end; peak slip and RMS of (λ − 0.1) [-] over the
+four wheels (λ of seed eq 2.1 from the plant's true wheel and hub speeds, ε = 0.1 m/s), torque
+chatter (mean |ΔT| per 15 ms period over the wheels) [N·m], yaw disturbance (peak |r| [rad/s]
+and peak |ψ| [deg]; on a straight line the driver's corrections included), final |y| [m],
+battery energy [kJ], peak and RMS plant tire utilisation |F|/(μF_z) [-].
+
+**Parity** (`--parity N`): N random TVS_SPEC 7 problems (`allocation.cases.random_inputs`)
+with random demanded force, μ and loads; `solve_slipmin` (float32) against the same QP solved
+exactly with qpsolvers/DAQP (float64), and the regularised z against the exact LP optimum.
+
+**Tuning** (`--tune STEPS`): optax Adam on log(k_p), log(k_i) of SRC (with PER's yaw
+controller) on the `low_mu` launch, objective −distance after 1.5 s; gradients through the
+closed loop, checked against central finite differences at the start; the tuned gains are
+re-simulated (validation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tvsjax import manoeuvres as M  # noqa: E402
+from tvsjax._io import save_figure, write_json  # noqa: E402
+from tvsjax.traction import MODES, TractionMode  # noqa: E402
+from tvsjax.traction.loop import LoopScenario, run_batch, variant  # noqa: E402
+
+SLIP_TARGET = 0.1
+EPS = 0.1
+Y_WHEEL = np.array([-0.6, 0.6, -0.6, 0.6])
+
+
+def _corner_path(radius=20.0, entry=10.0):
+    n_in = 20
+    xs = np.linspace(0.0, entry, n_in, endpoint=False)
+    ys = np.zeros(n_in)
+    phi = np.linspace(0.0, 1.5 * np.pi, M.N_PATH - n_in)
+    xc = entry + radius * np.sin(phi)
+    yc = radius * (1.0 - np.cos(phi))
+    return np.r_[xs, xc], np.r_[ys, yc]
+
+
+def scenarios(duration: float):
+    """name -> (manoeuvre, t_mu_step, mu_after)."""
+    full = ((0.0,), (1.0,), (1.0,))
+    straight = (np.linspace(0, 400, M.N_PATH), np.zeros(M.N_PATH))
+    return {
+        "low_mu": (M.make(duration=duration, v0=0.0, pedal=full, mu_road=0.5), 1e9, 1.0),
+        "split_mu": (M.make(duration=duration, v0=0.0, pedal=full, path=straight,
+                            mu_road=(0.3, 1.0, 0.3, 1.0)), 1e9, 1.0),
+        "mu_step": (M.make(duration=duration, v0=0.0, pedal=full), 1.5, 0.45),
+        "corner": (M.make(duration=duration, v0=10.0, pedal=full, path=_corner_path(),
+                          lookahead_time=0.3, lookahead_min=2.5), 1e9, 1.0),
+        # part throttle: a feasible force demand, where slip-min has room to redistribute
+        "corner_part": (M.make(duration=duration, v0=10.0, pedal=((0.0,), (0.4,), (1.0,)),
+                               path=_corner_path(), lookahead_time=0.3, lookahead_min=2.5),
+                        1e9, 1.0),
+    }
+
+
+def variants():
+    out = {}
+    for yaw in (True, False):
+        sfx = "" if yaw else "_noyaw"
+        for m in MODES:
+            out[f"{m.value}{sfx}"] = variant(m, False, yaw)
+        out[f"slipmin{sfx}"] = variant(TractionMode.NONE, True, yaw)
+    return out
+
+
+def kpis(tr, i: int) -> dict:
+    """KPIs of run i of a batched `LoopTrace` (module docstring)."""
+    g = lambda a: np.asarray(a[i], dtype=np.float64)
+    vw = g(tr.omega) * 0.2228169
+    vhub = g(tr.vx)[:, None] - g(tr.r)[:, None] * Y_WHEEL[None, :]
+    lam = (vw - vhub) / np.maximum(np.maximum(vw, vhub), EPS)
+    tq = g(tr.torque)
+    drive = g(tr.pedal) > 0
+    dl = lam[drive] - SLIP_TARGET if drive.any() else lam - SLIP_TARGET
+    return {
+        "distance_m": float(g(tr.distance)[-1]),
+        "speed_m_s": float(g(tr.vx)[-1]),
+        "slip_peak": float(np.max(lam)),
+        "slip_rms_vs_target": float(np.sqrt(np.mean(dl ** 2))),
+        "torque_chatter_Nm": float(np.mean(np.abs(np.diff(tq, axis=0)))),
+        "yaw_rate_peak_rad_s": float(np.max(np.abs(g(tr.r)))),
+        "heading_peak_deg": float(np.degrees(np.max(np.abs(g(tr.psi))))),
+        "final_abs_y_m": float(abs(g(tr.y)[-1])),
+        "energy_kJ": float(g(tr.e_batt)[-1] / 1e3),
+        "util_peak": float(np.max(g(tr.util))),
+        "util_rms": float(np.sqrt(np.mean(g(tr.util) ** 2))),
+        "nonfinite": bool(not np.all(np.isfinite(tq))),
+    }, lam
+
+
+def compare(out_dir: Path, duration: float, smoke: bool) -> dict:
+    scs = scenarios(duration)
+    vs = variants()
+    if smoke:
+        scs = {k: scs[k] for k in ("low_mu", "split_mu")}
+        vs = {k: vs[k] for k in ("none", "src", "slipmin")}
+    runs, keys = [], []
+    for sn, (man, tstep, mu_after) in scs.items():
+        for vn, var in vs.items():
+            runs.append(LoopScenario.default(man, var, t_mu_step=tstep, mu_after=mu_after))
+            keys.append((sn, vn))
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *runs)
+    t0 = time.perf_counter()
+    tr = run_batch(batch, duration)
+    jax.block_until_ready(tr)
+    secs = time.perf_counter() - t0
+    table = {}
+    lams = {}
+    for i, (sn, vn) in enumerate(keys):
+        k, lam = kpis(tr, i)
+        table.setdefault(sn, {})[vn] = k
+        lams[(sn, vn)] = lam
+    _figures(out_dir, tr, keys, lams, table, duration)
+    return {"seconds_incl_compile": secs, "runs": len(keys), "duration_s": duration,
+            "table": table}
+
+
+def _figures(out_dir, tr, keys, lams, table, duration):
+    from matplotlib.figure import Figure
+
+    names = sorted({s for s, _ in keys}, key=[s for s, _ in keys].index)
+    vnames = sorted({v for _, v in keys}, key=[v for _, v in keys].index)
+    for what in ("slip", "torque"):
+        yaws = [y for y in (True, False) if any(v.endswith("_noyaw") != y for v in vnames)]
+        fig = Figure(figsize=(6.5 * len(yaws), 3.2 * len(names)))
+        for r, sn in enumerate(names):
+            for c, yaw in enumerate(yaws):
+                ax = fig.add_subplot(len(names), len(yaws), len(yaws) * r + c + 1)
+                for i, (s, v) in enumerate(keys):
+                    if s != sn or (v.endswith("_noyaw") == yaw):
+                        continue
+                    t = np.asarray(tr.t[i])
+                    if what == "slip":
+                        yv = lams[(s, v)].mean(axis=1)
+                    else:
+                        yv = np.asarray(tr.torque[i]).mean(axis=1)
+                    ax.plot(t, yv, label=v, lw=1)
+                if what == "slip":
+                    ax.axhline(SLIP_TARGET, color="k", ls=":", lw=0.8)
+                    ax.set_ylim(-0.2, 1.05)
+                ax.set_title(f"{sn}, {'with' if yaw else 'without'} PER yaw control")
+                ax.set_xlabel("t [s]")
+                ax.set_ylabel("mean slip ratio λ (eq 2.1)" if what == "slip"
+                              else "mean motor torque [N·m]")
+                ax.legend(fontsize=6, ncol=3)
+        fig.tight_layout()
+        save_figure(fig, out_dir / f"{what}_traces.png")
+    kp = ("distance_m", "slip_rms_vs_target", "torque_chatter_Nm", "yaw_rate_peak_rad_s",
+          "energy_kJ")
+    fig = Figure(figsize=(14, 2.6 * len(kp)))
+    for r, k in enumerate(kp):
+        ax = fig.add_subplot(len(kp), 1, r + 1)
+        w = 0.8 / len(vnames)
+        for j, v in enumerate(vnames):
+            ax.bar(np.arange(len(names)) + j * w, [table[s][v][k] for s in names], w,
+                   label=v)
+        ax.set_xticks(np.arange(len(names)) + 0.4 - w / 2, names)
+        ax.set_ylabel(k)
+        if r == 0:
+            ax.legend(fontsize=6, ncol=6)
+    fig.tight_layout()
+    save_figure(fig, out_dir / "kpis.png")
+
+
+def parity(n: int, seed: int = 0) -> dict:
+    """Slip-min solver vs exact (module docstring)."""
+    from tvsjax import allocator as al
+    from tvsjax.allocation import slipmin as sm
+    from tvsjax.allocation.cases import random_inputs
+
+    inp, _ = random_inputs(n, seed)
+    rng = np.random.default_rng(seed + 1)
+    base = jax.vmap(lambda kw: al.build_problem(**kw))(
+        {k: jnp.asarray(v, jnp.float32) for k, v in inp.items()})
+    force = rng.uniform(-1500.0, 3500.0, n)
+    mu = rng.uniform(0.3, 1.6, (n, 4))
+    fz = rng.uniform(0.0, 1400.0, (n, 4))
+    fy = rng.normal(0.0, 600.0, (n, 4))
+    out = {"n": n}
+    for comb in (False, True):
+        cfg = sm.SlipMinConfig(combined=comb)
+        probs = jax.vmap(lambda b, f, m, z, y: sm.build_slipmin_problem(
+            b, force=f, mu=m, fz=z, fy=y))(base, jnp.asarray(force, jnp.float32),
+                                             jnp.asarray(mu, jnp.float32),
+                                             jnp.asarray(fz, jnp.float32),
+                                             jnp.asarray(fy, jnp.float32))
+        t0 = time.perf_counter()
+        res = jax.jit(jax.vmap(sm.solve_slipmin, in_axes=(0, None)))(probs, cfg)
+        jax.block_until_ready(res)
+        t_jax = time.perf_counter() - t0
+        with jax.enable_x64(True):
+            p64 = jax.tree.map(lambda x: jnp.asarray(np.asarray(x), jnp.float64)
+                               if np.asarray(x).dtype.kind == "f" else x, probs)
+            ex = sm.solve_slipmin_exact(p64, cfg)
+            lp = sm.solve_slipmin_exact(p64, sm.SlipMinConfig(weight=0.0, combined=comb))
+        st = np.asarray(res.status)
+        dT = np.abs(np.asarray(res.torque) - ex["torque"]).max(axis=1)
+        found = ex["found"] & lp["found"]
+        out["combined" if comb else "x_only"] = {
+            "exact_found": int(found.sum()),
+            "worst_torque_gap_Nm": float(dT[found].max()),
+            "median_torque_gap_Nm": float(np.median(dT[found])),
+            "worst_z_gap_vs_exact_qp": float(np.abs(np.asarray(res.util_max)
+                                                    - ex["util_max"])[found].max()),
+            "worst_z_excess_vs_exact_lp": float((np.asarray(res.util_max)
+                                                 - lp["util_max"])[found].max()),
+            "failed_flags": int(((st & 8) != 0).sum()),
+            "invalid_flags": int(((st & 16) != 0).sum()),
+            "status_counts": {str(k): int(v) for k, v in zip(*np.unique(st,
+                                                                        return_counts=True),
+                                                             strict=True)},
+            "jax_seconds_incl_compile": t_jax,
+        }
+    return out
+
+
+def tune(steps: int, duration: float = 1.5, lr: float = 0.15) -> dict:
+    """Adam on log SRC gains, low-μ launch (module docstring)."""
+    import optax
+
+    man = M.make(duration=duration, v0=0.0, pedal=((0.0,), (1.0,), (1.0,)), mu_road=0.5)
+    sc0 = LoopScenario.default(man, variant(TractionMode.SRC, False, True))
+    batch0 = jax.tree.map(lambda x: x[None], sc0)
+
+    def with_gains(theta):
+        g = jnp.exp(theta)
+        return eqx.tree_at(lambda s: (s.traction.src.k_p, s.traction.src.k_i), batch0,
+                           (g[0][None], g[1][None]))
+
+    def loss(theta):
+        tr = run_batch(with_gains(theta), duration)
+        return -tr.distance[0, -1]
+
+    vg = jax.jit(jax.value_and_grad(loss))
+    theta = jnp.log(jnp.asarray([float(sc0.traction.src.k_p), float(sc0.traction.src.k_i)]))
+    f0, g0 = vg(theta)
+    h = 0.02
+    fd = [float((loss(theta + h * e) - loss(theta - h * e)) / (2 * h)) for e in jnp.eye(2)]
+    opt = optax.adam(lr)
+    state = opt.init(theta)
+    hist = [{"k_p": float(jnp.exp(theta[0])), "k_i": float(jnp.exp(theta[1])),
+             "distance_m": -float(f0)}]
+    best = (float(f0), theta)
+    for _ in range(steps):
+        f, g = vg(theta)
+        if float(f) < best[0]:
+            best = (float(f), theta)
+        upd, state = opt.update(g, state)
+        theta = optax.apply_updates(theta, upd)
+        hist.append({"k_p": float(jnp.exp(theta[0])), "k_i": float(jnp.exp(theta[1])),
+                     "distance_m": -float(f)})
+    f_last = float(loss(theta))
+    if f_last < best[0]:
+        best = (f_last, theta)
+    # validation: the tuned gains re-simulated in a fresh call
+    val = -float(loss(best[1]))
+    return {"objective": f"-distance after {duration:.1f} s, low-mu launch, SRC with PER yaw",
+            "grad_at_start": [float(x) for x in g0], "fd_at_start": fd,
+            "history": hist, "tuned": {"k_p": float(jnp.exp(best[1][0])),
+                                       "k_i": float(jnp.exp(best[1][1]))},
+            "distance_start_m": -float(f0), "distance_tuned_validated_m": val}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/seed002_compare")
+    ap.add_argument("--smoke", action="store_true", help="2 scenarios x 3 variants, 0.45 s")
+    ap.add_argument("--duration", type=float, default=3.0)
+    ap.add_argument("--parity", type=int, default=0, help="run the parity check on N problems")
+    ap.add_argument("--tune", type=int, default=-1, help="run the SRC tuning demo (steps)")
+    a = ap.parse_args(argv)
+    out_dir = Path(a.out)
+    if a.parity > 0:
+        res = parity(a.parity)
+        write_json(out_dir / "parity.json", res)
+        for k in ("x_only", "combined"):
+            r = res[k]
+            print(f"{k}: worst torque gap {r['worst_torque_gap_Nm']:.3g} N·m, z vs QP "
+                  f"{r['worst_z_gap_vs_exact_qp']:.3g}, z excess vs LP "
+                  f"{r['worst_z_excess_vs_exact_lp']:.3g}, failed {r['failed_flags']}")
+        print(f"wrote {out_dir}")
+        return 0
+    if a.tune >= 0:
+        res = tune(a.tune, duration=0.45 if a.smoke else 1.5)
+        write_json(out_dir / "tune.json", res)
+        print(f"grad {res['grad_at_start']} fd {res['fd_at_start']}; distance "
+              f"{res['distance_start_m']:.3f} -> {res['distance_tuned_validated_m']:.3f} m "
+              f"with {res['tuned']}")
+        print(f"wrote {out_dir}")
+        return 0
+    duration = 0.45 if a.smoke else a.duration
+    res = compare(out_dir, duration, a.smoke)
+    res["smoke"] = a.smoke
+    write_json(out_dir / "compare.json", res)
+    cols = ("distance_m", "speed_m_s", "slip_peak", "slip_rms_vs_target", "torque_chatter_Nm",
+            "yaw_rate_peak_rad_s", "heading_peak_deg", "energy_kJ", "util_peak")
+    print("scenario  variant        " + " ".join(f"{c[:12]:>12}" for c in cols))
+    for sn, rows in res["table"].items():
+        for vn, k in rows.items():
+            print(f"{sn:9} {vn:14} " + " ".join(f"{k[c]:12.3f}" for c in cols))
+    print(f"wrote {out_dir} ({res['seconds_incl_compile']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
