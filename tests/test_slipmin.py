@@ -49,7 +49,7 @@ def test_equal_utilisation_closed_form():
     unique solution F_i = F cap_i/Σ cap (all utilisations equal to F/Σcap)."""
     cap = jnp.asarray([600.0, 700.0, 900.0, 1000.0])
     p = sm.build_slipmin_problem(_base(), force=1500.0, mu=1.0, fz=cap)
-    r = sm.solve_slipmin(p, sm.SlipMinConfig(yaw_penalty=0.0))
+    r = jax.jit(sm.solve_slipmin)(p, sm.SlipMinConfig(yaw_penalty=0.0))
     z = 1500.0 / float(jnp.sum(cap))
     np.testing.assert_allclose(np.asarray(r.util), z, rtol=1e-4)
     assert float(r.util_max) == pytest.approx(z, rel=1e-4)
@@ -66,7 +66,7 @@ def test_gradient_matches_closed_form(x64):
         p = sm.build_slipmin_problem(base, force=force, mu=1.0, fz=cap)
         return sm.solve_slipmin(p, sm.SlipMinConfig(yaw_penalty=0.0)).util_max
 
-    gf, gc = jax.grad(z_of, argnums=(0, 1))(jnp.asarray(1500.0), cap)
+    gf, gc = jax.jit(jax.grad(z_of, argnums=(0, 1)))(jnp.asarray(1500.0), cap)
     s = float(jnp.sum(cap))
     assert float(gf) == pytest.approx(1.0 / s, rel=1e-6)
     np.testing.assert_allclose(np.asarray(gc), -1500.0 / s**2, rtol=1e-6)
@@ -84,7 +84,7 @@ def test_combined_polygon_closed_form():
     cap = jnp.asarray([600.0, 700.0, 900.0, 1000.0])
     beta = 0.4
     p = sm.build_slipmin_problem(_base(), force=1200.0, mu=1.0, fz=cap, fy=beta * cap)
-    r = sm.solve_slipmin(p, sm.SlipMinConfig(yaw_penalty=0.0, combined=True))
+    r = jax.jit(sm.solve_slipmin)(p, sm.SlipMinConfig(yaw_penalty=0.0, combined=True))
     alpha = 1200.0 / float(jnp.sum(cap))
     z = max(np.cos(t) * alpha + np.sin(t) * beta for t in sm.COMBINED_ANGLES)
     assert float(r.util_max) == pytest.approx(z, rel=1e-4)
@@ -127,23 +127,25 @@ def test_gradient_matches_finite_differences(x64):
     probs = jax.tree.map(lambda x: jnp.asarray(np.asarray(x), jnp.float64)
                          if np.asarray(x).dtype.kind == "f" else x, _random(12, 11))
     w = jnp.asarray([1.0, -2.0, 3.0, 0.5])
+
+    @jax.jit
+    def f(p, force, cap):
+        q = eqx.tree_at(lambda q: (q.force, q.cap), p, (force, cap))
+        r = sm.solve_slipmin(q)
+        return jnp.dot(r.torque, w) + 100.0 * r.util_max
+
+    grad = jax.jit(jax.grad(f, argnums=(1, 2)))
     checked = 0
     for k in range(12):
         p = jax.tree.map(lambda x, k=k: x[k], probs)
-
-        def f(force, cap, p=p):
-            q = eqx.tree_at(lambda q: (q.force, q.cap), p, (force, cap))
-            r = sm.solve_slipmin(q)
-            return jnp.dot(r.torque, w) + 100.0 * r.util_max
-
-        g = jax.grad(f, argnums=(0, 1))(p.force, p.cap)
+        g = grad(p, p.force, p.cap)
         h = 1e-3
         args = [(p.force + h, p.cap), (p.force - h, p.cap)]
         e = jnp.eye(4)
         for i in range(4):
             args += [(p.force, p.cap + h * e[i]), (p.force, p.cap - h * e[i])]
-        f0 = float(f(p.force, p.cap))
-        vals = [float(f(*a)) for a in args]
+        f0 = float(f(p, p.force, p.cap))
+        vals = [float(f(p, *a)) for a in args]
         for j, gj in enumerate([g[0]] + [g[1][i] for i in range(4)]):
             fwd, bwd = (vals[2 * j] - f0) / h, (f0 - vals[2 * j + 1]) / h
             if abs(fwd - bwd) > 1e-3 * (1 + abs(fwd)):
@@ -154,24 +156,29 @@ def test_gradient_matches_finite_differences(x64):
     assert checked >= 30
 
 
-def test_infeasible_demand_gives_the_largest_force_and_a_flag():
-    """Demand beyond the bounds: FORCE_RELAXED, finite torques at PER's maximum force (the
-    elastic row; PER's allocator maximises the same force under the same yaw equality)."""
+def test_infeasible_demand_flagged_and_clipped_to_pers_reach():
+    """Demand beyond the bounds: alone, the elastic row gives finite torques, less force than
+    demanded and FORCE_RELAXED; after `demand_within_reach` slip-min meets PER's maximal
+    force (PER's allocator maximises the same force under the same yaw equality) within its
+    margin and PER's reached yaw acceleration, with no relaxation flag."""
     base = _base(lb=-10.0, ub=12.0, u=1.0)
     p = sm.build_slipmin_problem(base, force=1e5, mu=1.0, fz=800.0)
-    r = sm.solve_slipmin(p)
+    solve = jax.jit(sm.solve_slipmin)
+    r = solve(p)
     assert int(r.status) & int(sm.SlipMinStatus.FORCE_RELAXED)
-    assert np.all(np.isfinite(np.asarray(r.torque)))
+    assert np.all(np.isfinite(np.asarray(r.torque))) and float(r.force) < 1e5
     per = al.solve(base)
-    assert float(r.force) == pytest.approx(float(per.force), rel=1e-2)
-    assert float(r.yaw_acc) == pytest.approx(float(per.yaw_acc), abs=1e-2)
+    r2 = solve(sm.demand_within_reach(p, per))
+    assert float(r2.force) == pytest.approx(float(per.force), rel=3e-3)
+    assert float(r2.yaw_acc) == pytest.approx(float(per.yaw_acc), abs=1e-3)
+    assert not int(r2.status) & int(sm.SlipMinStatus.FORCE_RELAXED | sm.SlipMinStatus.FAILED)
 
 
 def test_lifted_wheel_carries_no_force():
     """F_z = 0 on one wheel: its capacity is the 1 N floor, so it carries ≤ z·1 N."""
     p = sm.build_slipmin_problem(_base(), force=1000.0, mu=1.0,
                                  fz=jnp.asarray([0.0, 800.0, 800.0, 800.0]))
-    r = sm.solve_slipmin(p, sm.SlipMinConfig(yaw_penalty=0.0))
+    r = jax.jit(sm.solve_slipmin)(p, sm.SlipMinConfig(yaw_penalty=0.0))
     assert abs(float(r.torque[0]) * C[0]) <= float(r.util_max) * 1.0 + 0.5
     assert float(r.force) == pytest.approx(1000.0, rel=1e-4)
 

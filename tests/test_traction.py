@@ -182,6 +182,28 @@ def test_every_mode_finite_at_standstill_and_zero_load():
         assert np.all(np.isfinite(np.asarray(leaf)))
 
 
+def test_closed_loop_src_limits_slip_on_low_mu():
+    """The closed loop (tvsjax.traction.loop) without the slip-min program (one small
+    compile): PER's T_SL alone vs SRC on a low-μ launch, 0.3 s. T_SL comes from the dry-road
+    tire model, so the wheels spin up; SRC holds the plant's slip ratio far lower. Finite."""
+    from tvsjax import manoeuvres as man_mod
+    from tvsjax.traction.loop import LoopScenario, run_batch, variant
+
+    man = man_mod.make(duration=0.3, v0=0.0, pedal=((0.0,), (1.0,), (1.0,)), mu_road=0.5)
+    scs = [LoopScenario.default(man, variant(m)) for m in (TractionMode.NONE, TractionMode.SRC)]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *scs)
+    tr = run_batch(batch, 0.3, include_slipmin=False)
+    for leaf in jax.tree.leaves(tr):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    slip = np.asarray(tr.slip_est)
+    assert slip[0, -1].mean() > 0.5  # T_SL alone: spinning
+    assert slip[1, -1].mean() < 0.5 * slip[0, -1].mean()
+    cap = np.asarray(tr.cap)
+    assert np.all(cap[0] == float(TP.t_max)) and cap[1].min() < float(TP.t_max)
+    assert np.all(np.asarray(tr.torque)[1] <= cap[1] + 1e-4)
+
+
+@pytest.mark.slow
 def test_closed_loop_comparison_smoke(tmp_path, capsys):
     """The comparison experiment's smoke size (2 scenarios × 3 variants, 0.45 s, one compiled
     call): files written, everything finite, and SRC holds the slip closer to its target than
@@ -203,3 +225,13 @@ def test_closed_loop_comparison_smoke(tmp_path, capsys):
     low = t["low_mu"]
     assert low["src"]["slip_rms_vs_target"] < 0.5 * low["none"]["slip_rms_vs_target"]
     assert low["src"]["distance_m"] > low["none"]["distance_m"]
+
+
+def test_bad_parameters_raise():
+    from tvsjax._errors import UserError
+    from tvsjax.traction import MTTEParams
+
+    with pytest.raises(UserError, match="eps"):
+        SpeedEstimatorParams.per22(eps=0.0)
+    with pytest.raises(UserError, match="alpha"):
+        MTTEParams(alpha=jnp.asarray(0.0), tau_lpf=jnp.asarray(0.02), t_floor=jnp.asarray(4.0))

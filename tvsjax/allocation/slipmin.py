@@ -29,9 +29,13 @@ F_s = 875 N, the yaw and power rows by their largest coefficient, as in `allocat
   **Limitation** (measured): where one wheel's lateral estimate alone pins z, the other
   torques are set by the regularisation only and float32 may lose them (2 of 400 random
   problems off by 0.6 and 20 N·m, one flagged FAILED); the x-only variant has no such case.
-  κ = Σ cap_i / F_s weights z by the total capacity: κ z is the peak utilisation in force
+* κ = Σ cap_i / F_s weights z by the total capacity: κ z is the peak utilisation in force
   units, so the force row's multiplier is 1 (scaled) when no bound is active, for any μ·F_z.
-* **Infeasible demand**: the force and yaw equalities are elastic, with exact L1 penalties
+  The utilisation rows are divided by cap_i (same constraints, O(1) coefficients on z).
+* **Infeasible demand**: `demand_within_reach` applies PER's lexicographic order first (yaw
+  target clipped to its reachable range, force demand clipped to PER's maximal force at that
+  yaw, both from `allocator.solve`); the closed loop uses it. Beyond that, the force and yaw
+  equalities are elastic, with exact L1 penalties
   ρ_F = `force_penalty`, ρ_M = `yaw_penalty`. Whenever the demand can be met with multipliers
   below the penalties (met exactly: exact-penalty theorem) it is met; otherwise the residual is
   the smallest weighted violation, and the status says FORCE_RELAXED / YAW_RELAXED.
@@ -39,14 +43,14 @@ F_s = 875 N, the yaw and power rows by their largest coefficient, as in `allocat
   TVS_SPEC 7): the force demand is given up only where bounds make its last newton cost more
   than twice the unbounded price (i.e. where it is infeasible or nearly so). Larger penalties
   are exact in more cases but the multipliers (~ρ) enter the barrier matrix as λ²/μ, and with
-  ρ = 10/30 float32 lost the torques on 1 of 300 random problems (4.2 N·m); with 2/5 the worst
-  gap is 2e-5 N·m (measured, see below). `yaw_penalty = 0` frees the yaw moment (the "no yaw
+  ρ = 10/30 float32 lost the torques on 1 of 300 random problems (4.2 N·m); with 2/5 it
+  did not (measured, see Solver). `yaw_penalty = 0` frees the yaw moment (the "no yaw
   controller" variant).
 * **Regularisation**: (ε/2)Σt² (ε = `weight`, default 1e-2) makes the torques unique (the
   min-max optimum leaves every wheel that is not the most utilised free) and continuous in
   the data, choosing the least copper loss among (nearly) min-max allocations; δ = 1e-6 fixes
   z. It costs at most ε/2·Σt² ≤ 2ε = 0.02 of peak utilisation against the LP; measured
-  (200 random problems, float32) 2.3e-6, because z is a kink of the objective
+  (float32, x-only) ≤ 1e-5, because z is a kink of the objective
   (`experiments/seed002_traction_compare.py --parity`, `tests/test_slipmin.py`).
 * Bounds as in `allocator` level 0/1: lb > ub → torque fixed to clip(0, ub, lb)
   (BOUNDS_CONFLICT); the power interval is clipped into the box's range (POWER_RELAXED).
@@ -56,9 +60,13 @@ F_s = 875 N, the yaw and power rows by their largest coefficient, as in `allocat
 **Solver** (`solve_slipmin`, differentiable, fixed work). A primal-dual interior-point
 method (Mehrotra predictor–corrector, infeasible start) with a fixed number of iterations
 (`iterations`, default 30) on the 9-variable problem above; each iteration solves the
-11×11 reduced KKT system. The barrier is floored at `mu_min` (1e-10 in scaled units, i.e.
-a duality gap ≤ m·1e-10; measured in float32 against the exact QP: 200 random problems,
-worst torque gap 6.7e-4 N·m with floor 1e-10, 3.4e-3 with 1e-9, 0.016 with 1e-8).
+11×11 reduced KKT system. The start has the torques nearest zero in the box and z above
+every utilisation row there (a lifted wheel with a forced torque needs z ≫ 1). The barrier
+is floored at `mu_min` (1e-10 in scaled units, i.e. a duality gap ≤ m·1e-10; float32
+against the exact QP, 400 random problems of `allocation.cases` with random demand, μ, F_z:
+worst torque gap 7e-6 N·m, x-only; an earlier formulation gave 6.7e-4 / 3.4e-3 / 0.016 N·m
+for floors 1e-10 / 1e-9 / 1e-8). (An unreduced, row-scaled KKT system was tried for float32
+robustness and diverged on 64 of 300 problems; the reduced one is kept.)
 The iterations are not differentiated; one final Newton step on the
 barrier KKT conditions at the floor is (implicit differentiation of the central-path point:
 dx/dθ = −K⁻¹ ∂F/∂θ). **Decision:** an IPM rather than active-set enumeration as in
@@ -87,7 +95,12 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from tvsjax._errors import UserError
-from tvsjax.allocation.problem import FORCE_SCALE, TORQUE_SCALE, AllocationProblem
+from tvsjax.allocation.problem import (
+    FORCE_SCALE,
+    TORQUE_SCALE,
+    AllocationProblem,
+    AllocationResult,
+)
 
 __all__ = [
     "SlipMinConfig",
@@ -95,6 +108,7 @@ __all__ = [
     "SlipMinResult",
     "SlipMinStatus",
     "build_slipmin_problem",
+    "demand_within_reach",
     "solve_slipmin",
     "solve_slipmin_exact",
     "utilisation",
@@ -223,6 +237,24 @@ def build_slipmin_problem(
     ok = ok & jnp.all(jnp.isfinite(mu)) & jnp.all(jnp.isfinite(fz)) & jnp.isfinite(force)
     cap = jnp.maximum(mu * fz, _CAP_FLOOR)
     return SlipMinProblem(base=base, force=force, cap=cap, fy=fy, valid_input=ok)
+
+
+def demand_within_reach(problem: SlipMinProblem, per: AllocationResult,
+                        margin: float = 2e-3) -> SlipMinProblem:
+    """PER's lexicographic order (TVS_SPEC 7) before slip minimisation: the yaw target is
+    replaced by the one PER's allocator reached for (`per.yaw_target`, level 2: the reachable
+    value closest to u), and the demanded force is clipped to PER's maximal force at that yaw
+    (`per.force`, level 3), shrunk by `margin` (the regularised LP's force gap is ≤ 0.19 %).
+
+    `per` = `allocator.solve(problem.base)`. Then the elastic rows only absorb rounding, and
+    slip-min meets every demand PER could meet, with the smallest peak utilisation.
+    """
+    b = problem.base
+    f_max = per.force * (1.0 - margin)
+    force = jnp.where(b.direction > 0, jnp.minimum(problem.force, f_max),
+                      jnp.maximum(problem.force, f_max))
+    base = eqx.tree_at(lambda q: q.b_eq, b, per.yaw_target - b.yaw_offset)
+    return eqx.tree_at(lambda q: (q.base, q.force), problem, (base, force))
 
 
 # ---------------------------------------------------------------------------------------------

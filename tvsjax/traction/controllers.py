@@ -37,10 +37,13 @@ from __future__ import annotations
 import enum
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from tvsjax._errors import UserError
 from tvsjax.traction.estimation import (
     SpeedEstimatorParams,
     estimate_speed,
@@ -67,6 +70,19 @@ G = 9.81
 
 def _f(x) -> Array:
     return jnp.asarray(x, dtype=float)
+
+
+def _check_range(name, v, lo, hi, lo_open=False):
+    """Eager range check of a concrete leaf (skipped for tracers); UserError names it."""
+    if isinstance(v, jax.core.Tracer):
+        return
+    a = np.asarray(v, dtype=float)
+    bad = ~np.isfinite(a) | ((a <= lo) if lo_open else (a < lo))
+    if hi is not None:
+        bad |= a > hi
+    if np.any(bad):
+        rng = f"{'(' if lo_open else '['}{lo}, {'inf)' if hi is None else str(hi) + ']'}"
+        raise UserError(f"{name} must lie in {rng}, got {a}")
 
 
 class TractionMode(enum.Enum):
@@ -97,12 +113,19 @@ class SMCParams(eqx.Module):
     tau_mu: Array
     mu0: Array
 
+    def __check_init__(self):
+        _check_range("SMCParams.psi", self.psi, 0.0, None, lo_open=True)
+        _check_range("SMCParams.tau_mu", self.tau_mu, 0.0, None)
+
 
 class MFCParams(eqx.Module):
     """Model following: k [N·m per rad/s], τ_hp high-pass time constant [s]."""
 
     k: Array
     tau_hp: Array
+
+    def __check_init__(self):
+        _check_range("MFCParams.tau_hp", self.tau_hp, 0.0, None, lo_open=True)
 
 
 class MTTEParams(eqx.Module):
@@ -111,6 +134,10 @@ class MTTEParams(eqx.Module):
     alpha: Array
     tau_lpf: Array
     t_floor: Array
+
+    def __check_init__(self):
+        _check_range("MTTEParams.alpha", self.alpha, 0.0, 1.0, lo_open=True)
+        _check_range("MTTEParams.tau_lpf", self.tau_lpf, 0.0, None)
 
 
 class TractionParams(eqx.Module):

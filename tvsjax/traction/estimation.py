@@ -28,9 +28,13 @@ around) is not the subject of seed 002 and is not treated specially.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
+
+from tvsjax._errors import UserError
 
 __all__ = ["SpeedEstimatorParams", "estimate_speed", "slip_ratio", "wheel_hub_speeds"]
 
@@ -50,6 +54,17 @@ class SpeedEstimatorParams(eqx.Module):
     gain_up: Array
     eps: Array
     y: Array
+
+    def __check_init__(self):
+        for name in ("gain_down", "gain_up", "eps"):
+            v = getattr(self, name)
+            if isinstance(v, jax.core.Tracer):
+                continue
+            a = np.asarray(v, dtype=float)
+            lo_ok = a > 0 if name == "eps" else a >= 0
+            if not np.all(np.isfinite(a) & lo_ok & ((a <= 1) | (name == "eps"))):
+                allowed = "(0, inf) m/s" if name == "eps" else "[0, 1]"
+                raise UserError(f"SpeedEstimatorParams.{name} must lie in {allowed}, got {a}")
 
     @classmethod
     def per22(cls, **kw) -> SpeedEstimatorParams:

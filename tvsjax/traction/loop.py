@@ -20,9 +20,10 @@ one is applied). **μ step**: the road friction of each wheel is multiplied by `
 (4,) from `t_mu_step` on (a leaf each), a minimal stand-in for road surfaces in the plant.
 
 **Force demand of slip-min**: F_d = d·Σ C_T2F,i T_max (the pedal as a fraction of the full
-motor force); where it is infeasible under the bounds/power the elastic row gives the largest
-achievable force (FORCE_RELAXED), as PER's LP does. μ_i for the utilisation is the
-controller's own belief, μ_x(F̂_z)·`mu_factor_x` (it does not know the road).
+motor force), clipped by `slipmin.demand_within_reach` to PER's maximal force at PER's
+(reachable) yaw target, so slip-min delivers what PER would where the demand exceeds it.
+μ_i for the utilisation is the controller's own belief, μ_x(F̂_z)·`mu_factor_x`
+(it does not know the road).
 """
 
 from __future__ import annotations
@@ -138,8 +139,12 @@ def _equal(cp: ControllerParams, d, lb, ub, omega_m):
 
 
 def run_loop(sc: LoopScenario, duration: float,
-             slipmin_config: _sm.SlipMinConfig | None = None) -> LoopTrace:
-    """Simulate ONE scenario for `duration` s (static); returns the per-period trace."""
+             slipmin_config: _sm.SlipMinConfig | None = None,
+             include_slipmin: bool = True) -> LoopTrace:
+    """Simulate ONE scenario for `duration` s (static); returns the per-period trace.
+
+    `include_slipmin=False` (static) leaves the slip-min solve out of the program (smaller
+    compile); `variant.slipmin` is then ignored (PER's allocation is applied)."""
     if slipmin_config is None:
         slipmin_config = _sm.SlipMinConfig()
     cp, man, tp, var = sc.controller, sc.manoeuvre, sc.traction, sc.variant
@@ -174,19 +179,24 @@ def run_loop(sc: LoopScenario, duration: float,
         omega_m = cp.gear_ratio * ps.omega
         d = cmd.pedal
         # PER: LP with yaw, or equal split without
-        t_lp = _alloc.solve(prob).torque
+        res_lp = _alloc.solve(prob)
+        t_lp = res_lp.torque
         t_eq = _equal(cp, d, lb, ub, omega_m)
         t_per = var.yaw * t_lp + (1.0 - var.yaw) * t_eq
         st_per = jnp.zeros((), jnp.int32)
-        # slip-min, yaw row weighted by the switch
-        mu_b = _tire.mux(cp.tire, cout.fz_est) * cp.mu_factor_x
-        smp = _sm.build_slipmin_problem(prob, force=d * f_full, mu=mu_b, fz=cout.fz_est,
-                                        fy=cout.fy_est)
-        smc = eqx.tree_at(lambda c: c.yaw_penalty, slipmin_config,
-                          var.yaw * jnp.asarray(slipmin_config.yaw_penalty, float))
-        res_sm = _sm.solve_slipmin(smp, smc)
-        torque = var.slipmin * res_sm.torque + (1.0 - var.slipmin) * t_per
-        status = jnp.where(var.slipmin > 0.5, res_sm.status, st_per)
+        if include_slipmin:
+            # slip-min, yaw row weighted by the switch
+            mu_b = _tire.mux(cp.tire, cout.fz_est) * cp.mu_factor_x
+            smp = _sm.build_slipmin_problem(prob, force=d * f_full, mu=mu_b, fz=cout.fz_est,
+                                            fy=cout.fy_est)
+            smp = _sm.demand_within_reach(smp, res_lp)
+            smc = eqx.tree_at(lambda c: c.yaw_penalty, slipmin_config,
+                              var.yaw * jnp.asarray(slipmin_config.yaw_penalty, float))
+            res_sm = _sm.solve_slipmin(smp, smc)
+            torque = var.slipmin * res_sm.torque + (1.0 - var.slipmin) * t_per
+            status = jnp.where(var.slipmin > 0.5, res_sm.status, st_per)
+        else:
+            torque, status = t_per, st_per
         a_ach = jnp.dot(prob.a_eq, torque) + prob.yaw_offset
         cs = eqx.tree_at(lambda c: (c.t_prev, c.a_ach_prev), cs, (torque, a_ach))
         inp = _dyn.PlantInput(steer=cmd.steer_wheel, torque=torque, brake=cmd.brake_pressure)
@@ -208,11 +218,13 @@ def run_loop(sc: LoopScenario, duration: float,
 
 
 def run_batch(scenarios: LoopScenario, duration: float,
-              slipmin_config: _sm.SlipMinConfig | None = None) -> LoopTrace:
+              slipmin_config: _sm.SlipMinConfig | None = None,
+              include_slipmin: bool = True) -> LoopTrace:
     """vmap of `run_loop` over a leading scenario axis, jitted."""
-    return _run_batch(scenarios, duration, slipmin_config)
+    return _run_batch(scenarios, duration, slipmin_config, include_slipmin)
 
 
 @eqx.filter_jit
-def _run_batch(scenarios, duration, slipmin_config):
-    return jax.vmap(lambda s: run_loop(s, duration, slipmin_config))(scenarios)
+def _run_batch(scenarios, duration, slipmin_config, include_slipmin):
+    return jax.vmap(lambda s: run_loop(s, duration, slipmin_config, include_slipmin))(
+        scenarios)
