@@ -239,6 +239,8 @@ def parity(n: int, seed: int = 0) -> dict:
         out["combined" if comb else "x_only"] = {
             "exact_found": int(found.sum()),
             "worst_torque_gap_Nm": float(dT[found].max()),
+            "worst_torque_gap_not_failed_Nm": float(dT[found & ((st & 8) == 0)].max()),
+            "problems_over_1e-3_Nm": int((dT[found] > 1e-3).sum()),
             "median_torque_gap_Nm": float(np.median(dT[found])),
             "worst_z_gap_vs_exact_qp": float(np.abs(np.asarray(res.util_max)
                                                     - ex["util_max"])[found].max()),
@@ -315,7 +317,9 @@ def main(argv=None) -> int:
         write_json(out_dir / "parity.json", res)
         for k in ("x_only", "combined"):
             r = res[k]
-            print(f"{k}: worst torque gap {r['worst_torque_gap_Nm']:.3g} N·m, z vs QP "
+            print(f"{k}: worst torque gap {r['worst_torque_gap_Nm']:.3g} N·m (not FAILED: "
+                  f"{r['worst_torque_gap_not_failed_Nm']:.3g}; > 1e-3: "
+                  f"{r['problems_over_1e-3_Nm']}), z vs QP "
                   f"{r['worst_z_gap_vs_exact_qp']:.3g}, z excess vs LP "
                   f"{r['worst_z_excess_vs_exact_lp']:.3g}, failed {r['failed_flags']}")
         print(f"wrote {out_dir}")

@@ -160,7 +160,9 @@ def test_infeasible_demand_flagged_and_clipped_to_pers_reach():
     """Demand beyond the bounds: alone, the elastic row gives finite torques, less force than
     demanded and FORCE_RELAXED; after `demand_within_reach` slip-min meets PER's maximal
     force (PER's allocator maximises the same force under the same yaw equality) within its
-    margin and PER's reached yaw acceleration, with no relaxation flag."""
+    margin and PER's reached yaw acceleration, with no relaxation flag, given a force penalty
+    above the demand's multiplier (ρ_F = 20 here; the default 2 stops at 1267 N of 1411 N,
+    trading the last part of the maximal force for peak utilisation, as documented)."""
     base = _base(lb=-10.0, ub=12.0, u=1.0)
     p = sm.build_slipmin_problem(base, force=1e5, mu=1.0, fz=800.0)
     solve = jax.jit(sm.solve_slipmin)
@@ -168,7 +170,8 @@ def test_infeasible_demand_flagged_and_clipped_to_pers_reach():
     assert int(r.status) & int(sm.SlipMinStatus.FORCE_RELAXED)
     assert np.all(np.isfinite(np.asarray(r.torque))) and float(r.force) < 1e5
     per = al.solve(base)
-    r2 = solve(sm.demand_within_reach(p, per))
+    r2 = solve(sm.demand_within_reach(p, per), sm.SlipMinConfig(force_penalty=20.0,
+                                                                 yaw_penalty=50.0))
     assert float(r2.force) == pytest.approx(float(per.force), rel=3e-3)
     assert float(r2.yaw_acc) == pytest.approx(float(per.yaw_acc), abs=1e-3)
     assert not int(r2.status) & int(sm.SlipMinStatus.FORCE_RELAXED | sm.SlipMinStatus.FAILED)

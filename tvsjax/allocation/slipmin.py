@@ -63,10 +63,12 @@ method (Mehrotra predictor–corrector, infeasible start) with a fixed number of
 11×11 reduced KKT system. The start has the torques nearest zero in the box and z above
 every utilisation row there (a lifted wheel with a forced torque needs z ≫ 1). The barrier
 is floored at `mu_min` (1e-10 in scaled units, i.e. a duality gap ≤ m·1e-10; float32
-against the exact QP, 400 random problems of `allocation.cases` with random demand, μ, F_z:
-worst torque gap 7e-6 N·m, x-only; an earlier formulation gave 6.7e-4 / 3.4e-3 / 0.016 N·m
-for floors 1e-10 / 1e-9 / 1e-8). (An unreduced, row-scaled KKT system was tried for float32
-robustness and diverged on 64 of 300 problems; the reduced one is kept.)
+against the exact QP, x-only, 400 random problems of `allocation.cases` with random demand,
+μ, F_z: worst torque gap 7e-6 N·m (test set, seed 5); on the experiment's set (seed 0) 7.5e-4
+N·m on 399 and 10.6 N·m on 1 that is flagged FAILED (`--parity 400`); an earlier
+formulation gave 6.7e-4 / 3.4e-3 / 0.016 N·m for floors 1e-10 / 1e-9 / 1e-8). (An
+unreduced, row-scaled KKT system was tried for float32 robustness and diverged on 64 of
+300 problems; the reduced one is kept.)
 The iterations are not differentiated; one final Newton step on the
 barrier KKT conditions at the floor is (implicit differentiation of the central-path point:
 dx/dθ = −K⁻¹ ∂F/∂θ). **Decision:** an IPM rather than active-set enumeration as in
@@ -246,8 +248,12 @@ def demand_within_reach(problem: SlipMinProblem, per: AllocationResult,
     value closest to u), and the demanded force is clipped to PER's maximal force at that yaw
     (`per.force`, level 3), shrunk by `margin` (the regularised LP's force gap is ≤ 0.19 %).
 
-    `per` = `allocator.solve(problem.base)`. Then the elastic rows only absorb rounding, and
-    slip-min meets every demand PER could meet, with the smallest peak utilisation.
+    `per` = `allocator.solve(problem.base)`. The clipped demand is feasible; it is met exactly
+    where its multiplier is below the penalties (with the default ρ_F = 2, slip-min may still
+    give up the last part of a maximal-force demand when that part costs more than twice the
+    unbounded price in peak utilisation: measured 1267 N instead of 1411 N in
+    `tests/test_slipmin.py`; ρ_F = 20 meets it, but larger penalties cost float32 accuracy on
+    relaxed problems, see the module docstring).
     """
     b = problem.base
     f_max = per.force * (1.0 - margin)
