@@ -36,7 +36,9 @@ exactly with qpsolvers/DAQP (float64), and the regularised z against the exact L
 **Tuning** (`--tune STEPS`): optax Adam on log(k_p), log(k_i) of SRC (with PER's yaw
 controller) on the `low_mu` launch, objective −distance after 1.5 s; gradients through the
 closed loop, checked against central finite differences at the start; the tuned gains are
-re-simulated (validation).
+re-simulated (validation). **Status: not validated.** `--tune 1 --smoke` (0.45 s launch)
+gave AD (−6.9e3, −1.1e3) against FD (−2.19, 0.18) per unit log-gain: the gradient through
+the spinning-wheel launch does not match, so no tuned gains are claimed.
 """
 
 from __future__ import annotations
