@@ -116,6 +116,10 @@ def run_job(cfg, *, compare_baseline=False, chunk=None, progress=True) -> JobRes
         with tqdm(total=n * len(configs), unit="run", desc="simulate", disable=not progress) as bar:
             for sc in configs:
                 bar.set_postfix_str(sc.allocation.value)
+                if progress:
+                    size = n if chunk is None else max(1, min(chunk, n))
+                    bar.write(f"compiling the closed loop ({sc.allocation.value} allocation) "
+                              f"for batch {size}… (first call; the compilation cache keeps it)")
                 results.append(run_batch(job.scenarios, sc, n, chunk, bar))
         x64 = bool(jax.config.jax_enable_x64)
     return JobResult(results=results, build_s=build_s, x64=x64)

@@ -97,14 +97,18 @@ def _status_names(code: int) -> list[str]:
     return names or ["OK"]
 
 
-def _kpi_block(res: BatchResult, i: int) -> dict[str, Any]:
-    from tvsjax.kpis import KPI_NAMES, KPI_UNITS
+def _kpi_block(res: BatchResult, i: int, kind: str) -> dict[str, Any]:
+    """Status and KPIs of run `i`: every KPI with its value (None if not finite), unit and
+    whether it means anything for a `kind` manoeuvre (`tvsjax.kpis.applies`)."""
+    from tvsjax.kpis import KPI_NAMES, KPI_UNITS, applies
 
     code = int(res.status[i])
+    values = {k: float(res.kpis[k][i]) for k in KPI_NAMES}
     kpis = {}
     for k in KPI_NAMES:
-        v = float(res.kpis[k][i])
-        kpis[k] = {"value": v if np.isfinite(v) else None, "unit": KPI_UNITS[k]}
+        v = values[k]
+        kpis[k] = {"value": v if np.isfinite(v) else None, "unit": KPI_UNITS[k],
+                   "applies": applies(k, kind, values)}  # fmt: skip
     return {
         "allocation": res.allocation,
         "status": {"code": code, "flags": _status_names(code)},
@@ -189,9 +193,9 @@ def write_run_dir(rd: RunDir, cfg, run: JobResult, *, max_figures: int = 20,
                 ov = {s: dict(getattr(r, s)) for s in ("car", "controller", "driver")}
                 if any(ov.values()):
                     entry["overrides"] = {k: v for k, v in ov.items() if v}
-                entry.update(_kpi_block(tv, i))
+                entry.update(_kpi_block(tv, i, r.kind))
                 if base is not None:
-                    entry["baseline"] = _kpi_block(base, i)
+                    entry["baseline"] = _kpi_block(base, i, r.kind)
                 runs_out.append(entry)
                 tr = _lane(tv.trace, i, r.duration)
                 btr = None if base is None else _lane(base.trace, i, r.duration)

@@ -175,14 +175,24 @@ def _simulate(args) -> int:
     summary = simulate_run.write_run_dir(rd, cfg, run, max_figures=args.max_figures,
                                          timeseries=not args.no_timeseries, progress=progress,
                                          command=command)  # fmt: skip
-    cols = ("yaw_rms", "ay_steady", "beta_peak", "energy")
+    from tvsjax.kpis import KPI_UNITS
+
+    cols = ("yaw_rms", "ay_steady", "beta_peak", "exit_speed", "energy")
     w = max(12, *(len(e["name"]) for e in summary["runs"]))
-    print(f"{'run':{w}s} {'status':18s} " + " ".join(f"{c:>10s}" for c in cols))
+    heads = [f"{c} [{KPI_UNITS[c]}]" for c in cols]
+    cw = [max(10, len(h)) for h in heads]
+    print(f"{'run':{w}s} {'status':18s} " + " ".join(f"{h:>{n}s}" for h, n in zip(heads, cw,
+                                                                                 strict=True)))
     for e in summary["runs"]:
         for label, block in [("", e)] + ([("  no TV", e["baseline"])] if "baseline" in e else []):
-            vals = " ".join(f"{_fmt(block['kpis'][c]['value']):>10s}" for c in cols)
+            vals = " ".join(
+                f"{_fmt(block['kpis'][c]['value'] if block['kpis'][c]['applies'] else None):>{n}s}"
+                for c, n in zip(cols, cw, strict=True)
+            )
             flags = ",".join(block["status"]["flags"])
             print(f"{label or e['name']:{w}s} {flags:18s} {vals}")
+    print("(- : does not apply to the manoeuvre or not finite; statuses: tvsjax report RUN_DIR "
+          "explains every flag)")
     print(f"wrote {args.out} ({summary['n_runs']} runs; summary.json, config.toml)")
     return 0
 

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from tvsjax._errors import UserError
+from tvsjax._progress import compiling
 from tvsjax.cli.args import add_progress_arg, add_run_dir_args, mode_of, positive_int
 
 
@@ -162,6 +163,10 @@ def _sensitivity(args) -> int:
     from tvsjax import sweep as sw
 
     spec = sw.load_spec(args.spec)
+    mode = args.mode if args.mode != "auto" else sw.jacobian_mode(len(spec.parameters),
+                                                                  len(spec.kpis))  # fmt: skip
+    compiling(f"the KPI Jacobian ({mode}, {len(spec.parameters)} parameters x "
+              f"{len(spec.kpis)} KPIs) of {spec.job.runs[0].name}")  # fmt: skip
     sens = sw.spec_sensitivities(spec, at=args.at, mode=args.mode)
     files = sw.write_sensitivities(
         sens, args.out, meta={"source": str(args.spec), "spec_hash": spec.hash, "at": args.at}

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from tvsjax._io import write_json
+from tvsjax._progress import compiling
 from tvsjax.kpis import KPI_UNITS
 from tvsjax.rundir import RunDir
 from tvsjax.sweep.backends import Backend, LocalBackend
@@ -164,6 +165,8 @@ def run_sweep(
     n_new = 0
     if jobs:
         try:
+            if progress:
+                compiling(f"the sweep's chunk function ({backend.name} backend)", spec.chunk)
             backend.start(spec)
             t_run = time.perf_counter()
             with tqdm(
