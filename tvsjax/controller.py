@@ -116,6 +116,7 @@ class ControllerParams(eqx.Module):
     rho_air: Array
     roll_split_front: Array
     period: float = eqx.field(static=True, default=0.015)
+    power_row: str = eqx.field(static=True, default="per22")
 
     @classmethod
     def per22(cls, **overrides) -> ControllerParams:
@@ -151,7 +152,7 @@ class ControllerParams(eqx.Module):
             rho_air=_f(1.225),
             roll_split_front=_f(0.5),
         )
-        unknown = set(overrides) - set(values) - {"period"}
+        unknown = set(overrides) - set(values) - {"period", "power_row"}
         if unknown:
             raise TypeError(f"unknown ControllerParams field(s): {sorted(unknown)}")
         values.update(overrides)
@@ -392,6 +393,7 @@ def step(
         p_regen=cp.p_regen,
         eta_m=cp.eta_m,
         t_prev=state.t_prev,
+        power_row=cp.power_row,
     )
     if allocation is Allocation.EQUAL:
         torque = _equal_split(cp, d, lb, ub, omega_m)

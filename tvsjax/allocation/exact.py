@@ -16,6 +16,7 @@ so solver tolerances mean the same thing for every problem.
 
 from __future__ import annotations
 
+import itertools
 import time
 import warnings
 from typing import Literal, NamedTuple
@@ -62,9 +63,10 @@ class ExactResult(NamedTuple):
 
 
 def _np_leaves(problems):
-
+    """The problem's fields as float64 NumPy arrays; `p_coef_neg` only for the loss-aware row."""
     f = {k: np.asarray(getattr(problems, k), dtype=np.float64)
-         for k in AllocationProblem.__dataclass_fields__}
+         for k in AllocationProblem.__dataclass_fields__
+         if getattr(problems, k) is not None}
     return f
 
 
@@ -125,24 +127,61 @@ def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
     ya = ya if ya > 0 else 1.0
     pa = np.max(np.abs(g["p_coef"])) * ts
     pa = pa if pa > 0 else 1.0
+    kinked = "p_coef_neg" in g
+    if kinked:
+        pa = max(np.max(np.abs(g["p_coef"])), np.max(np.abs(g["p_coef_neg"]))) * ts
+        pa = pa if pa > 0 else 1.0
     a = g["a_eq"] * ts / ya
     b = g["b_eq"] / ya
     p = g["p_coef"] * ts / pa
+    pn = g["p_coef_neg"] * ts / pa if kinked else p
     plo, phi = g["p_lo"] / pa, g["p_hi"] / pa
     if plo > phi:
         status |= int(AllocStatus.POWER_RELAXED)
         plo = phi = 0.5 * (plo + phi)
-    rlo = np.sum(np.minimum(p * lb, p * ub))
-    rhi = np.sum(np.maximum(p * lb, p * ub))
+    pl, pu = np.maximum(p * lb, pn * lb), np.maximum(p * ub, pn * ub)  # monotone rows
+    rlo = np.sum(np.minimum(pl, pu))
+    rhi = np.sum(np.maximum(pl, pu))
     if plo > rhi + 1e-9 or phi < rlo - 1e-9:
         status |= int(AllocStatus.POWER_RELAXED)
     plo, phi = np.clip(plo, rlo, rhi), np.clip(phi, rlo, rhi)
     c = g["direction"] * g["c_t2f"] * ts / FORCE_SCALE
+    tref = mix * g["t_prev"] / ts if kind == "qp" else np.zeros(4)
+    if kinked:
+        t, st, target, obj = _solve_kinked(a, b, p, pn, plo, phi, c, tref, lb, ub, kind, eps,
+                                           solver, lp_solver, opts)
+        status |= st
+        pw = float(np.sum(np.maximum(p * t, pn * t)))
+        pviol = max(pw - phi, 0.0) + max(plo - pw, 0.0)
+        bviol = max(np.max(lb - t), np.max(t - ub), 0.0)
+        if pviol > tol_feas or bviol > tol_feas:
+            status |= int(AllocStatus.FAILED)
+        return (t * ts, status, target * ya + g["yaw_offset"], pviol * pa, bviol * ts, obj,
+                not (status & int(AllocStatus.FAILED)))
+    t, st, target, obj = _solve_linear(a, b, p, plo, phi, c, tref, lb, ub, kind, eps, solver,
+                                       lp_solver, opts)
+    status |= st
+    pw = p @ t
+    pviol = max(pw - phi, 0.0) + max(plo - pw, 0.0)
+    bviol = max(np.max(lb - t), np.max(t - ub), 0.0)
+    if pviol > tol_feas or bviol > tol_feas:
+        status |= int(AllocStatus.FAILED)
+    T = t * ts
+    return (T, status, target * ya + g["yaw_offset"], pviol * pa, bviol * ts, obj,
+            not (status & int(AllocStatus.FAILED)))
+
+
+def _solve_linear(a, b, p, plo, phi, c, tref, lb, ub, kind, eps, solver, lp_solver, opts):
+    """Levels 2-3 with a linear power row on n variables (scaled units): the primary problem
+    with the yaw equality, else PER's secondary optimisation and the primary at the achieved
+    yaw acceleration. Returns (t, status flags, yaw target, objective value)."""
+    n = a.size
+    status = 0
     if kind == "qp":
-        P = eps * np.eye(4)
-        q = -c - eps * mix * g["t_prev"] / ts
+        P = eps * np.eye(n)
+        q = -c - eps * tref
     else:
-        P = np.zeros((4, 4))
+        P = np.zeros((n, n))
         q = -c
     G = np.stack([p, -p])
     h = np.array([phi, -plo])
@@ -151,8 +190,8 @@ def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
     target = b
     if not ok:
         # Secondary optimisation (TVS_SPEC 7): minimise the yaw error e over power and bounds.
-        Ps = np.zeros((5, 5))
-        qs = np.array([0.0, 0.0, 0.0, 0.0, 1.0])
+        Ps = np.zeros((n + 1, n + 1))
+        qs = np.append(np.zeros(n), 1.0)
         Gs = np.array([
             [*a, -1.0], [*(-a), -1.0], [*p, 0.0], [*(-p), 0.0],
         ])
@@ -162,7 +201,7 @@ def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
         if not ok_s:  # degenerate optimum (a single vertex): HiGHS through SciPy, exact LP
             ok_s, x = _linprog(qs, Gs, hs, np.append(lb, 0.0), np.append(ub, _BIG))
         if ok_s:
-            target = float(a @ x[:4])
+            target = float(a @ x[:n])
             if abs(target - b) > 1e-7:
                 status |= int(AllocStatus.YAW_RELAXED)
             ok, t = _qp(P, q, G, h, A, np.array([target]), lb, ub, solver, opts)
@@ -176,20 +215,59 @@ def _solve_one(f, i, kind, solver, lp_solver, eps, mix, opts, tol_feas):
                 h2 = np.concatenate([h, [target + tau, -(target - tau)]])
                 ok, t = _qp(P, q, G2, h2, None, None, lb, ub, solver, opts)
             if not ok:
-                t = x[:4]
+                t = x[:n]
                 status |= int(AllocStatus.FAILED)
         else:
             status |= int(AllocStatus.FAILED)
-            t = np.clip(np.zeros(4), lb, ub)
+            t = np.clip(np.zeros(n), lb, ub)
     obj = float(0.5 * t @ P @ t + q @ t)
-    pw = p @ t
-    pviol = max(pw - phi, 0.0) + max(plo - pw, 0.0)
-    bviol = max(np.max(lb - t), np.max(t - ub), 0.0)
-    if pviol > tol_feas or bviol > tol_feas:
-        status |= int(AllocStatus.FAILED)
-    T = t * ts
-    return (T, status, target * ya + g["yaw_offset"], pviol * pa, bviol * ts, obj,
-            not (status & int(AllocStatus.FAILED)))
+    return t, status, target, obj
+
+
+def _solve_kinked(a, b, p, pn, plo, phi, c, tref, lb, ub, kind, eps, solver, lp_solver, opts):
+    """Levels 2-3 with the loss-aware row Σ max(p⁺t, p⁻t) (issue 10), exactly.
+
+    Split t = t⁺ + t⁻ (t⁺ ≥ 0 on the drive slope p⁺, t⁻ ≤ 0 on the regen slope p⁻) gives an
+    LP/QP in 8 variables whose row is linear. Using both halves of one motor only raises the
+    row's value, which never helps against the ceiling but can against the regen floor (the
+    non-convex part); when the split solution does that, the problem is solved on each of
+    the 16 sign orthants (linear row there) and the lexicographically best is kept (smallest
+    yaw error, then objective). The QP's regulariser is ε/2(|t⁺ − t_ref⁺|² + |t⁻ − t_ref⁻|²),
+    equal to ε/2|t − t_ref|² whenever only one half is used."""
+    lo2 = np.concatenate([np.maximum(lb, 0.0), np.minimum(lb, 0.0)])
+    hi2 = np.concatenate([np.maximum(ub, 0.0), np.minimum(ub, 0.0)])
+    lo2 = np.minimum(lo2, hi2)
+    tr2 = np.concatenate([np.maximum(tref, 0.0), np.minimum(tref, 0.0)])
+    t2, status, target, obj = _solve_linear(
+        np.tile(a, 2), b, np.concatenate([p, pn]), plo, phi, np.tile(c, 2), tr2, lo2, hi2,
+        kind, eps, solver, lp_solver, opts)
+    tp, tn = t2[:4], t2[4:]
+    if not np.any((tp > 1e-9) & (tn < -1e-9)):
+        return tp + tn, status, target, obj
+    best = None
+    for signs in itertools.product((True, False), repeat=4):
+        s_ = np.asarray(signs)
+        lo = np.where(s_, np.maximum(lb, 0.0), lb)
+        hi = np.where(s_, ub, np.minimum(ub, 0.0))
+        if np.any(lo > hi + 1e-12):
+            continue
+        lo = np.minimum(lo, hi)
+        po = np.where(s_, p, pn)
+        r_lo = np.sum(np.minimum(po * lo, po * hi))
+        r_hi = np.sum(np.maximum(po * lo, po * hi))
+        if r_lo > phi + 1e-9 or r_hi < plo - 1e-9:
+            continue
+        tref_o = np.clip(tref, lo, hi)
+        t, st, tg, ob = _solve_linear(a, b, po, plo, phi, c, tref_o, lo, hi, kind, eps,
+                                      solver, lp_solver, opts)
+        if st & int(AllocStatus.FAILED):
+            continue
+        key = (round(abs(tg - b), 9), ob)
+        if best is None or key < best[0]:
+            best = (key, t, st, tg, ob)
+    if best is None:
+        return tp + tn, status | int(AllocStatus.FAILED), target, obj
+    return best[1], best[2], best[3], best[4]
 
 
 def solve_exact(
@@ -258,7 +336,9 @@ def solve_exact(
     res = ExactResult(
         torque=out_T, status=out_s, yaw_acc=yaw, yaw_target=out_tg,
         yaw_residual=yaw - out_tg, force=np.einsum("bi,bi->b", f["c_t2f"], out_T),
-        power=np.einsum("bi,bi->b", f["p_coef"], out_T), power_violation=out_pv,
+        power=(np.einsum("bi,bi->b", f["p_coef"], out_T) if "p_coef_neg" not in f else
+               np.sum(np.maximum(f["p_coef"] * out_T, f["p_coef_neg"] * out_T), axis=1)),
+        power_violation=out_pv,
         bound_violation=out_bv, objective=out_obj, found=out_ok, seconds=secs,
     )
     if single:
@@ -278,7 +358,8 @@ def exact_callback(problem, *, kind: Literal["lp", "qp"] = "lp", solver: str = "
     import jax
     import jax.numpy as jnp
 
-    names = list(AllocationProblem.__dataclass_fields__)
+    names = [k for k in AllocationProblem.__dataclass_fields__
+             if getattr(problem, k) is not None]
     leaves = [jnp.asarray(getattr(problem, k)) for k in names]
     dt = leaves[0].dtype
 

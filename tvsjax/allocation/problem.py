@@ -25,6 +25,9 @@ __all__ = [
     "OMEGA_REGEN_MIN",
     "TORQUE_SCALE",
     "build_problem",
+    "battery_power",
+    "power_slopes",
+    "POWER_ROWS",
 ]
 
 TORQUE_SCALE = 25.0
@@ -72,6 +75,12 @@ class AllocationProblem(eqx.Module):
         p_coef: power-row coefficients ω_m,i/η_m, W per N·m.
         p_lo, p_hi: power interval for Σ p_coef·T, W.
         t_prev: previous torques, N·m (reference of the optional rate regularisation).
+        p_coef_neg: None for PER's linear power row (TVS_SPEC 7, the `per22` row: Σ T ω/η for
+            every sign of T). For the loss-aware row (issue 10), the slopes for T < 0, W per
+            N·m, while `p_coef` holds those for T > 0: the row is then the battery power
+            Σ max(p_coef,i·T_i, p_coef_neg,i·T_i) (`battery_power`), piecewise linear and
+            convex in T. Whether it is None is part of the pytree structure, so the solver
+            chooses its code path statically.
     """
 
     lb: Array
@@ -85,6 +94,35 @@ class AllocationProblem(eqx.Module):
     p_lo: Array
     p_hi: Array
     t_prev: Array
+    p_coef_neg: Array | None = None
+
+
+POWER_ROWS = ("per22", "loss_aware")
+"""Forms of the power row: PER's Σ T ω/η (`per22`) and the loss-aware battery power."""
+
+
+def power_slopes(omega_m: ArrayLike, eta_m: ArrayLike):
+    """Loss-aware power-row slopes (s⁺, s⁻), W per N·m, for T > 0 and T < 0 (issue 10).
+
+    Battery power of one motor: mechanical power T·ω divided by η_m while it drives (T·ω > 0)
+    and multiplied by η_m while it regenerates (T·ω < 0), i.e. P(T) = max(s⁺T, s⁻T) with
+    s⁺ = ω/η, s⁻ = ω·η for ω ≥ 0 and s⁺ = ω·η, s⁻ = ω/η for ω < 0; s⁺ ≥ s⁻, so P is convex
+    and monotone in T. (TVS_SPEC 7, note on the power row.)
+    """
+    omega_m = jnp.asarray(omega_m)
+    eta = jnp.asarray(eta_m)
+    fwd = omega_m >= 0
+    return jnp.where(fwd, omega_m / eta, omega_m * eta), jnp.where(fwd, omega_m * eta,
+                                                                    omega_m / eta)
+
+
+def battery_power(problem: AllocationProblem, torque: ArrayLike) -> Array:
+    """The power row of `problem` at `torque`, W: Σ p_coef·T (PER's row) or, with the
+    loss-aware row, Σ max(p_coef·T, p_coef_neg·T) (one vehicle; vmap for batches)."""
+    t = jnp.asarray(torque)
+    if problem.p_coef_neg is None:
+        return jnp.sum(problem.p_coef * t, axis=-1)
+    return jnp.sum(jnp.maximum(problem.p_coef * t, problem.p_coef_neg * t), axis=-1)
 
 
 def build_problem(
@@ -104,6 +142,7 @@ def build_problem(
     eta_m: ArrayLike,
     t_prev: ArrayLike,
     omega_regen_min: ArrayLike = OMEGA_REGEN_MIN,
+    power_row: str = "per22",
 ) -> AllocationProblem:
     """Build the allocation problem of TVS_SPEC 7 from the controller's quantities (one vehicle).
 
@@ -120,6 +159,9 @@ def build_problem(
         eta_m: motor efficiency η_m (scalar or (4,)).
         t_prev: previous motor torques, N·m.
         omega_regen_min: ω_regen_min, rad/s.
+        power_row: "per22" (default): PER's Σ T_i ω_m,i / η_m (regenerated power credited
+            with a gain of 1/η_m², TVS_SPEC 7 note); "loss_aware": the battery power,
+            T·ω/η_m while driving and T·ω·η_m while regenerating (`power_slopes`).
 
     Rules applied here (TVS_SPEC 7):
         * objective sign: maximise driving force for d ≥ 0, braking force for d < 0;
@@ -147,7 +189,15 @@ def build_problem(
     a_eq = c_t2f * jnp.asarray(arm_x) / J
     yaw_offset = jnp.sum(jnp.asarray(arm_y) * jnp.asarray(fy)) / J
     b_eq = jnp.asarray(u) - yaw_offset
-    p_coef = jnp.broadcast_to(omega_m / jnp.asarray(eta_m), (4,))
+    if power_row not in POWER_ROWS:
+        raise ValueError(f"power_row must be one of {POWER_ROWS}, got {power_row!r}")
+    if power_row == "per22":
+        p_coef = jnp.broadcast_to(omega_m / jnp.asarray(eta_m), (4,))
+        p_neg = None
+    else:
+        s_pos, s_neg = power_slopes(omega_m, eta_m)
+        p_coef = jnp.broadcast_to(s_pos, (4,))
+        p_neg = jnp.broadcast_to(s_neg, (4,))
     p_lo = jnp.where(braking, d * p_regen, -jnp.asarray(p_regen))
     p_hi = jnp.where(braking, 0.0, d * p_batt)
     dt = jnp.result_type(lb, ub, a_eq, p_coef)
@@ -156,6 +206,7 @@ def build_problem(
         lb=f(lb), ub=f(ub), c_t2f=f(c_t2f), direction=f(direction), a_eq=f(a_eq),
         b_eq=f(b_eq), yaw_offset=f(yaw_offset), p_coef=f(p_coef), p_lo=f(p_lo), p_hi=f(p_hi),
         t_prev=f(jnp.broadcast_to(jnp.asarray(t_prev), (4,))),
+        p_coef_neg=None if p_neg is None else f(p_neg),
     )
 
 
@@ -214,7 +265,8 @@ class AllocationResult(eqx.Module):
         yaw_range: (2,) [a_min, a_max], the yaw accelerations reachable under bounds AND power,
             rad/s² (a tighter anti-windup range than TVS_SPEC 6's a⁻, a⁺).
         force: () Σ C_T2F,i T_i, N (longitudinal force, signed, > 0 forward).
-        power: () Σ T_i ω_m,i / η_m, W.
+        power: () the power row at the torques, W (Σ T_i ω_m,i / η_m, or the battery power
+            for the loss-aware row, `battery_power`).
         status: () int32, `AllocStatus` flags.
         valid: () bool: finite, residuals within tolerance, input valid.
     """

@@ -20,6 +20,7 @@ from tvsjax.allocation.problem import (
     AllocationResult,
     AllocatorConfig,
     AllocStatus,
+    battery_power,
 )
 
 __all__ = ["solve", "yaw_range"]
@@ -214,6 +215,74 @@ def _newton(lam_y, lam_p, pow_active, tref, c, a, p, eps, lb, ub, b, pw):
     return lam_y + dy, act * (lam_p + dp)
 
 
+# ---------------------------------------------------------------------------------------------
+# The loss-aware power row (issue 10): P(t) = Σ max(p⁺_i t_i, p⁻_i t_i), convex, monotone.
+
+
+def _pk(pp, pn, t):
+    """Per-motor loss-aware power max(p⁺t, p⁻t) (scaled)."""
+    return jnp.maximum(pp * t, pn * t)
+
+
+def _power_range_kinked(pp, pn, lb, ub):
+    """Range of Σ P_i(t_i) over the box (each P_i is monotone, so its ends are at lb, ub)."""
+    a, b = _pk(pp, pn, lb), _pk(pp, pn, ub)
+    return jnp.sum(jnp.minimum(a, b)), jnp.sum(jnp.maximum(a, b))
+
+
+_ORTHANTS = np.array(list(itertools.product((0.0, 1.0), repeat=4)))  # (16, 4), 1 = t ≥ 0
+
+
+def _orthant_max(a, pp, pn, lb, ub, plo, phi):
+    """max a·t s.t. box, plo ≤ Σ P_i(t_i) ≤ phi, EXACTLY: the row is linear on each of the 16
+    sign orthants, where `_knapsack_max` solves it in closed form; the best feasible orthant
+    wins (the floor plo ≤ P makes the feasible set non-convex, so a dual bound alone is not
+    exact). Returns (value, fixed, t_fixed) of the winning orthant."""
+    S = jnp.asarray(_ORTHANTS, a.dtype)
+    lbo = jnp.where(S > 0, jnp.maximum(lb, 0.0)[None], lb[None])
+    ubo = jnp.where(S > 0, ub[None], jnp.minimum(ub, 0.0)[None])
+    empty = jnp.any(lbo > ubo + _rtol(a.dtype), axis=1)
+    lbo = jnp.minimum(lbo, ubo)
+    po = jnp.where(S > 0, pp[None], pn[None])
+    rlo = jnp.sum(jnp.minimum(po * lbo, po * ubo), axis=1)
+    rhi = jnp.sum(jnp.maximum(po * lbo, po * ubo), axis=1)
+    tol = _rtol(a.dtype) * (1.0 + jnp.abs(plo) + jnp.abs(phi))
+    feas = ~empty & (rlo <= phi + tol) & (rhi >= plo - tol)
+    plo_o = jnp.clip(plo, rlo, rhi)
+    phi_o = jnp.clip(phi, rlo, rhi)
+    val, fixed, tfix = jax.vmap(_knapsack_max, in_axes=(None, 0, 0, 0, 0, 0))(
+        a, po, lbo, ubo, plo_o, phi_o)
+    score = jnp.where(jnp.any(feas), jnp.where(feas, val, -jnp.inf), val)
+    k = _first_index(score >= jnp.max(score))
+    return val[k], fixed[k], tfix[k]
+
+
+def _yaw_range_kinked(a, pp, pn, lb, ub, plo, phi):
+    amax, fix_hi, t_hi = _orthant_max(a, pp, pn, lb, ub, plo, phi)
+    amin, fix_lo, t_lo = _orthant_max(-a, pp, pn, lb, ub, plo, phi)
+    amin = -amin
+    bad = amin > amax
+    mid = 0.5 * (amin + amax)
+    return (jnp.where(bad, mid, amin), jnp.where(bad, mid, amax), (fix_lo, t_lo),
+            (fix_hi, t_hi))
+
+
+def _first_index(mask):
+    """Index of the first True of a 1-D mask (0 if none), by a min-reduction: XLA:CPU has
+    been seen to mis-select with argmin/argmax of these candidate arrays inside jit(vmap)."""
+    idx = jnp.arange(mask.shape[0])
+    return jnp.min(jnp.where(mask, idx, mask.shape[0] - 1))
+
+
+def _orthant_box(sigma, lb, ub):
+    """The box of the sign orthant `sigma` (True: t ≥ 0): [max(lb, 0), ub] or [lb, min(ub, 0)]
+    (empty halves collapse to their nearest point)."""
+    lo = jnp.where(sigma, jnp.maximum(lb, 0.0), lb)
+    hi = jnp.where(sigma, ub, jnp.minimum(ub, 0.0))
+    return jnp.minimum(lo, hi), hi
+
+
+
 class _Scaled(eqx.Module):
     lb: Array
     ub: Array
@@ -226,20 +295,25 @@ class _Scaled(eqx.Module):
     tref: Array
     ya: Array  # yaw row scale, rad/s² per unit of scaled a·t
     pa: Array  # power row scale, W per unit of scaled p·t
+    pn: Array | None = None  # loss-aware row: slopes for t < 0 (p holds those for t > 0)
 
 
 def _scale(prob: AllocationProblem, prev_mix) -> _Scaled:
     ts = TORQUE_SCALE
     ya = jax.lax.stop_gradient(jnp.max(jnp.abs(prob.a_eq)) * ts)
     ya = jnp.where(ya > 0, ya, 1.0)
-    pa = jax.lax.stop_gradient(jnp.max(jnp.abs(prob.p_coef)) * ts)
+    pmax = jnp.max(jnp.abs(prob.p_coef))
+    if prob.p_coef_neg is not None:
+        pmax = jnp.maximum(pmax, jnp.max(jnp.abs(prob.p_coef_neg)))
+    pa = jax.lax.stop_gradient(pmax * ts)
     pa = jnp.where(pa > 0, pa, 1.0)
+    pn = None if prob.p_coef_neg is None else prob.p_coef_neg * (ts / pa)
     return _Scaled(
         lb=prob.lb / ts, ub=prob.ub / ts,
         c=prob.direction * prob.c_t2f * (ts / FORCE_SCALE),
         a=prob.a_eq * (ts / ya), b=prob.b_eq / ya,
         p=prob.p_coef * (ts / pa), plo=prob.p_lo / pa, phi=prob.p_hi / pa,
-        tref=prev_mix * prob.t_prev / ts, ya=ya, pa=pa,
+        tref=prev_mix * prob.t_prev / ts, ya=ya, pa=pa, pn=pn,
     )
 
 
@@ -252,7 +326,10 @@ def _levels(s: _Scaled, relax_tol):
     """
     lb, ub, conflict = _resolve_bounds(s.lb, s.ub)
     p = s.p
-    rlo, rhi = _power_range(p, lb, ub)
+    if s.pn is None:
+        rlo, rhi = _power_range(p, lb, ub)
+    else:
+        rlo, rhi = _power_range_kinked(p, s.pn, lb, ub)
     empty = s.plo > s.phi
     mid = 0.5 * (s.plo + s.phi)
     plo_in = jnp.where(empty, mid, s.plo)
@@ -268,7 +345,11 @@ def _levels(s: _Scaled, relax_tol):
     t_plo = jnp.where(p > 0, lb, ub)
     lb = jnp.where(at_hi & pnz, t_phi, jnp.where(at_lo & pnz, t_plo, lb))
     ub = jnp.where(at_hi & pnz, t_phi, jnp.where(at_lo & pnz, t_plo, ub))
-    amin, amax, (fix_lo, t_lo), (fix_hi, t_hi) = _yaw_range_scaled(s.a, p, lb, ub, plo, phi)
+    if s.pn is None:
+        amin, amax, (fix_lo, t_lo), (fix_hi, t_hi) = _yaw_range_scaled(s.a, p, lb, ub, plo, phi)
+    else:
+        amin, amax, (fix_lo, t_lo), (fix_hi, t_hi) = _yaw_range_kinked(
+            s.a, p, s.pn, lb, ub, plo, phi)
     b = jnp.clip(s.b, amin, amax)
     yaw_relaxed = jnp.abs(b - s.b) > relax_tol
     # Level-2 face: yaw held at a_max (a_min) fixes the motors with non-zero reduced cost.
@@ -293,6 +374,7 @@ def _safe_problem(prob: AllocationProblem):
         lb=jnp.zeros(4), ub=jnp.zeros(4), c_t2f=jnp.ones(4), direction=jnp.ones(()),
         a_eq=jnp.ones(4), b_eq=jnp.zeros(()), yaw_offset=jnp.zeros(()), p_coef=jnp.ones(4),
         p_lo=-jnp.ones(()), p_hi=jnp.ones(()), t_prev=jnp.zeros(4),
+        p_coef_neg=None if prob.p_coef_neg is None else jnp.ones(4),
     )
     safe = jax.tree_util.tree_map(
         lambda x, y: jnp.where(ok, x, jnp.asarray(y, x.dtype)), prob, benign
@@ -323,6 +405,8 @@ def solve(problem: AllocationProblem, config: AllocatorConfig | None = None) -> 
     """
     if config is None:
         config = AllocatorConfig()
+    if problem.p_coef_neg is not None:
+        return _solve_loss_aware(problem, config)
     prob, ok_in = _safe_problem(problem)
     dt = prob.lb.dtype
     eps = jnp.asarray(config.weight, dt)
@@ -351,9 +435,9 @@ def solve(problem: AllocationProblem, config: AllocatorConfig | None = None) -> 
     pw = jnp.where(w_a > phi_, phi, jnp.where(w_a < plo_, plo, pw_))
     lam_y, lam_p = _newton(sg(lam_y), sg(lam_p), pow_active, tref, c, a, p, eps, lb, ub, b, pw)
     t, _ = _t_of(lam_y, lam_p, tref, c, a, p, eps, lb, ub)
+    pw_t = jnp.dot(p, t)
 
     yaw_res = jnp.dot(a, t) - b
-    pw_t = jnp.dot(p, t)
     pow_viol = jnp.maximum(pw_t - phi, 0.0) + jnp.maximum(plo - pw_t, 0.0)
     finite = jnp.all(jnp.isfinite(t))
     converged = (jnp.abs(yaw_res) <= config.tol) & (pow_viol <= config.tol) & finite
@@ -368,7 +452,45 @@ def solve(problem: AllocationProblem, config: AllocatorConfig | None = None) -> 
         yaw_target=b * s.ya + prob.yaw_offset,
         yaw_range=jnp.stack([amin, amax]) * s.ya + prob.yaw_offset,
         force=jnp.dot(prob.c_t2f, torque),
-        power=jnp.dot(prob.p_coef, torque),
+        power=battery_power(prob, torque),
         status=status,
         valid=converged & ok_in,
     )
+
+
+def _solve_loss_aware(problem: AllocationProblem, config: AllocatorConfig) -> AllocationResult:
+    """`solve` for the loss-aware power row Σ max(p⁺T, p⁻T) (issue 10).
+
+    The row is linear on each sign orthant of T. **Decision:** the orthant is the sign pattern
+    of the level-3 minimiser WITHOUT the power row (stage A on the full box, yaw at the
+    level-2 target computed with the exact loss-aware yaw range), and the problem is solved
+    exactly on that orthant's box with that orthant's slopes by the linear solver. Where the
+    optimum lies in that orthant (always on a straight road: the unconstrained optimum drives
+    every motor, so no motor regenerates to pay for another; and whenever the power row is
+    inactive) this is the exact optimum; where the power row pushes a motor across zero it
+    rests at zero instead (a feasible, slightly conservative allocation). The mismatch against
+    the exact loss-aware solver (`solve_exact`, all orthants) is measured in
+    experiments/allocator_chatter.py. The status flags are those of the orthant problem.
+    """
+    sg = jax.lax.stop_gradient
+    prob, _ = _safe_problem(problem)
+    dt = prob.lb.dtype
+    eps = jnp.asarray(config.weight, dt)
+    s = _scale(prob, jnp.asarray(config.prev_mix, dt))
+    lb, ub, _, _, _, _, b, _ = _levels(s, config.relax_tol)
+    nu_a = _stage_a(*(sg(x) for x in (s.tref, s.c, s.a, eps, lb, ub, b)))
+    t_a, _ = _t_of(nu_a, 0.0, sg(s.tref), sg(s.c), sg(s.a), sg(s.p), sg(eps), sg(lb), sg(ub))
+    sigma = sg(t_a >= 0)
+    lo, hi = _orthant_box(sigma, problem.lb, problem.ub)
+    lin = AllocationProblem(
+        lb=lo, ub=hi, c_t2f=problem.c_t2f, direction=problem.direction, a_eq=problem.a_eq,
+        b_eq=problem.b_eq, yaw_offset=problem.yaw_offset,
+        p_coef=jnp.where(sigma, problem.p_coef, problem.p_coef_neg), p_lo=problem.p_lo,
+        p_hi=problem.p_hi, t_prev=problem.t_prev,
+    )
+    res = solve(lin, config)
+    # the linear solve resolved lb > ub itself; report the original conflict as well
+    conflict = jnp.any(problem.lb > problem.ub)
+    status = res.status | jnp.where(conflict, int(AllocStatus.BOUNDS_CONFLICT), 0)
+    return eqx.tree_at(lambda r: (r.power, r.status), res,
+                       (battery_power(problem, res.torque), status.astype(jnp.int32)))
