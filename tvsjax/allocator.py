@@ -79,12 +79,15 @@ from tvsjax.allocation.exact import ExactResult, exact_callback, solve_exact
 from tvsjax.allocation.problem import (
     FORCE_SCALE,
     OMEGA_REGEN_MIN,
+    POWER_ROWS,
     TORQUE_SCALE,
     AllocationProblem,
     AllocationResult,
     AllocatorConfig,
     AllocStatus,
+    battery_power,
     build_problem,
+    power_slopes,
 )
 from tvsjax.allocation.solver import solve, yaw_range
 
@@ -95,6 +98,9 @@ __all__ = [
     "AllocationResult",
     "ExactResult",
     "build_problem",
+    "battery_power",
+    "power_slopes",
+    "POWER_ROWS",
     "solve",
     "yaw_range",
     "solve_exact",

@@ -83,7 +83,11 @@ SIMULATION_KEYS = ("duration", "allocation", "delay", "decimate", "noise", "x64"
 SCENARIO_KEYS = ("kind", "name", "seed", "car", "controller", "driver")
 """Keys of a `[[scenario]]` table other than the builder's arguments."""
 
-STATIC_KEYS = {"car": ("n_substeps", "integrator"), "controller": ("period",), "driver": ()}
+STATIC_KEYS = {
+    "car": ("n_substeps", "integrator"),
+    "controller": ("period", "preset", "power_row", "yaw_form"),
+    "driver": (),
+}
 """Static (compile-time) settings, allowed in the global sections only."""
 
 MAX_DELAY = 0.5
@@ -166,6 +170,10 @@ CONTROLLER_RULES = {
     "cog_height": _NONNEG,
     "rho_air": _POS,
     "roll_split_front": _FRACTION,
+    "yaw_mu_v": Rule(0.0, lo_closed=True, increasing=True),
+    "yaw_mu": _POS,
+    "yaw_c": _POS,
+    "yaw_sharpness": _NONNEG,
     **SHARED_RULES,
 }
 """Allowed ranges of `ControllerParams` leaves (`cla` and the tire polynomials: any finite)."""
@@ -366,8 +374,8 @@ def _base_trees(cfg_car, cfg_controller, cfg_driver):
         raise UserError(f"car.{next(iter(static))}: {exc}") from None
     plant = _apply_overrides(plant, "car", car, "car.")
     ctl = dict(cfg_controller)
-    period = ctl.pop("period", None)
-    cp = ControllerParams.per22() if period is None else ControllerParams.per22(period=period)
+    static = {k: ctl.pop(k) for k in ("period", "power_row", "yaw_form") if k in ctl}
+    cp = ControllerParams.preset(ctl.pop("preset", "per22"), **static)
     cp = _apply_overrides(cp, "controller", ctl, "controller.")
     dp = _apply_overrides(DriverParams.default(), "driver", cfg_driver, "driver.")
     return plant, cp, dp
@@ -385,7 +393,13 @@ def _static_value(section: str, name: str, v: Any) -> Any:
         return v
     if name == "period":
         return _number(v, key, Rule(0.0, 0.1))
-    raise AssertionError(name)
+    from tvsjax.allocator import POWER_ROWS
+    from tvsjax.controller import PRESETS, YAW_FORMS
+
+    choices = {"preset": tuple(PRESETS), "power_row": POWER_ROWS, "yaw_form": YAW_FORMS}[name]
+    if v not in choices:
+        raise UserError(f"{key} = {v!r}: choose one of {', '.join(choices)}")
+    return v
 
 
 def _overrides(d: Any, section: str, where: str, *, allow_static: bool) -> dict[str, Any]:

@@ -37,6 +37,7 @@ import enum
 
 import equinox as eqx
 import interpax
+import jax
 import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
@@ -52,6 +53,21 @@ from tvsjax.tire import TireParams
 
 G = 9.81
 """Gravity [m/s²] used by the controller (K_u = 0.24/g, TVS_SPEC 6)."""
+
+YAW_FORMS = ("table", "friction")
+"""Forms of the yaw-rate limit r_max(V): PER22's PCHIP table (`yaw_v`, `yaw_rmax`) or the
+friction-limited c·μ(V)·g/V of PER's March 2022 controller (`yaw_mu_v`, `yaw_mu`, `yaw_c`)."""
+
+FRICTION_V_MIN = 0.5
+"""Speed floor [m/s] of the friction form's 1/V (at 0.5 m/s the ceiling is ~30 rad/s: no limit)."""
+
+PRESETS = {
+    "per22": {},
+    "per22_march": {"p_gain": 10.0, "i_gain": 0.0, "t_gain": 0.0, "ku": 0.0,
+                    "yaw_form": "friction", "yaw_c": 0.8},
+    "tvsjax": {"power_row": "loss_aware"},
+}
+"""Named controllers (`ControllerParams.preset`); values override `ControllerParams.per22()`."""
 
 
 def _f(x: ArrayLike) -> Array:
@@ -115,8 +131,20 @@ class ControllerParams(eqx.Module):
     cla: Array
     rho_air: Array
     roll_split_front: Array
+    yaw_mu_v: Array
+    yaw_mu: Array
+    yaw_c: Array
+    yaw_sharpness: Array
     period: float = eqx.field(static=True, default=0.015)
     power_row: str = eqx.field(static=True, default="per22")
+    yaw_form: str = eqx.field(static=True, default="table")
+
+    def __check_init__(self):
+        if self.power_row not in _alloc.POWER_ROWS:
+            raise ValueError(f"power_row must be one of {_alloc.POWER_ROWS}, got "
+                             f"{self.power_row!r}")
+        if self.yaw_form not in YAW_FORMS:
+            raise ValueError(f"yaw_form must be one of {YAW_FORMS}, got {self.yaw_form!r}")
 
     @classmethod
     def per22(cls, **overrides) -> ControllerParams:
@@ -151,12 +179,36 @@ class ControllerParams(eqx.Module):
             cla=_f(2.157),
             rho_air=_f(1.225),
             roll_split_front=_f(0.5),
+            yaw_mu_v=_f([0.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 31.0]),
+            yaw_mu=_f([1.9, 1.9, 1.875, 1.85, 1.8, 1.725, 1.65, 1.5, 1.5]),
+            yaw_c=_f(0.8),
+            yaw_sharpness=_f(0.0),
         )
-        unknown = set(overrides) - set(values) - {"period", "power_row"}
+        unknown = set(overrides) - set(values) - {"period", "power_row", "yaw_form"}
         if unknown:
             raise TypeError(f"unknown ControllerParams field(s): {sorted(unknown)}")
         values.update(overrides)
         return cls(**values)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> ControllerParams:
+        """A named controller (`PRESETS`), with keyword overrides:
+
+        - `per22`: PER22's final controller (`startup.m`): table r_max, K_u = 0.24/g,
+          P/I/T = 30/30/100, PER's power row (TVS_SPEC 6, 7). The parity reference.
+        - `per22_march`: the controller of PER's March 2022 constant-velocity-turn study
+          (TVS_SPEC 6): no K_u term (K_u = 0: r_des = θ_avg·V/L), the friction-limited form
+          r_max = 0.8·μ(V)·g/V, P/I/T = 10/0/0 (PER's power row).
+        - `tvsjax`: where the tuner starts: PER22's gains, table and K_u with the loss-aware
+          power row (issue 10: the allocation does not fight itself).
+        """
+        base = dict(PRESETS[name]) if name in PRESETS else None
+        if base is None:
+            raise ValueError(f"unknown controller preset {name!r}; choose one of "
+                             f"{', '.join(PRESETS)}")
+        base = {k: (_f(v) if isinstance(v, (int, float)) else v) for k, v in base.items()}
+        base.update(overrides)
+        return cls.per22(**base)
 
 
 class Measurement(eqx.Module):
@@ -213,24 +265,65 @@ class ControllerOutput(eqx.Module):
 
 
 def yaw_rate_limit(cp: ControllerParams, speed: ArrayLike) -> Array:
-    """Friction-limited yaw rate r_max(V) [rad/s]: PCHIP through (`yaw_v`, `yaw_rmax`), held
-    constant outside the knot range (TVS_SPEC 6)."""
+    r"""Friction-limited yaw rate r_max(V) [rad/s] (TVS_SPEC 6), by `cp.yaw_form`:
+
+    - `table` (PER22): PCHIP through (`yaw_v`, `yaw_rmax`), held constant outside the knots;
+    - `friction` (PER's March 2022 form): $r_{max} = c\,\mu(V)\,g/V$ with μ(V) the PCHIP
+      through (`yaw_mu_v`, `yaw_mu`) (held outside) and c = `yaw_c`; V floored at
+      `FRICTION_V_MIN` (double-where safe at standstill). c·μ(V)·g is the lateral-acceleration
+      budget the ceiling allows at speed V [m/s²].
+    """
+    shape = jnp.shape(speed)
+    if cp.yaw_form == "friction":
+        v = jnp.clip(speed, cp.yaw_mu_v[0], cp.yaw_mu_v[-1])
+        mu = interpax.interp1d(jnp.reshape(v, (-1,)), cp.yaw_mu_v, cp.yaw_mu, method="monotonic")
+        vs = jnp.maximum(jnp.reshape(jnp.asarray(speed, float), (-1,)), FRICTION_V_MIN)
+        return jnp.reshape(cp.yaw_c * mu * G / vs, shape)
     v = jnp.clip(speed, cp.yaw_v[0], cp.yaw_v[-1])
-    shape = jnp.shape(v)
     out = interpax.interp1d(jnp.reshape(v, (-1,)), cp.yaw_v, cp.yaw_rmax, method="monotonic")
     return jnp.reshape(out, shape)
+
+
+def yaw_limit_table(cp: ControllerParams) -> Array:
+    """The ceiling sampled at PER's knots `yaw_v` [rad/s] (10,): what PER's `max_yaw_field`
+    holds for either form (the export of the friction form)."""
+    return yaw_rate_limit(cp, cp.yaw_v)
+
+
+def saturate(r_des: ArrayLike, r_max: ArrayLike, sharpness: ArrayLike) -> Array:
+    r"""The yaw limit r_ref = sign(r_des)·min(|r_des|, r_max) (TVS_SPEC 6), or its smooth form.
+
+    sharpness n = 0: the hard clip (the controller as it runs on the car). n > 0 (n ≥ 2 for
+    finite gradients at r_des = 0): $r_{ref} = r_{des}\,(1 + |r_{des}/r_{max}|^n)^{-1/n}$,
+    computed as r_des·exp(−softplus(n·ln|x|)/n) (no overflow for large n). It is below the
+    clip everywhere, tends to it as n → ∞ (|r_ref − clip| ≤ r_max·(1 − 2^{−1/n}) ≈ r_max·ln2/n,
+    at |r_des| = r_max), and has a non-zero derivative in r_max wherever r_des ≠ 0, so the
+    tuner can learn a limit that the training set only approaches (issue 10: tune with n
+    annealed upwards, validate with the clip).
+    """
+    r_des = jnp.asarray(r_des)
+    hard = jnp.clip(r_des, -r_max, r_max)
+    n = jnp.asarray(sharpness)
+    smooth_on = n > 0
+    n_safe = jnp.where(smooth_on, n, 2.0)
+    ax = jnp.abs(r_des) / r_max
+    pos = ax > 1e-30
+    lx = jnp.log(jnp.where(pos, ax, 1.0))
+    factor = jnp.where(pos, jnp.exp(-jax.nn.softplus(n_safe * lx) / n_safe), 1.0)
+    return jnp.where(smooth_on, r_des * factor, hard)
 
 
 def yaw_reference(cp: ControllerParams, theta_avg: ArrayLike, speed: ArrayLike):
     """(r_des, r_ref) [rad/s]: time-optimal steady-state yaw rate and its friction limit.
 
-    $r_{des} = \\theta_{avg}V/(l_f + l_r + K_uV^2)$ (Smith et al. eq. 25; TVS_SPEC 6), and
+    $r_{des} = \theta_{avg}V/(l_f + l_r + K_uV^2)$ (Smith et al. eq. 25; TVS_SPEC 6), and
     $r_{ref} = \\mathrm{clip}(r_{des}, -r_{max}(V), r_{max}(V))$, which equals
-    sign(r_des)·min(|r_des|, r_max).
+    sign(r_des)·min(|r_des|, r_max); with `yaw_sharpness` > 0 the smooth saturation of
+    `saturate` instead (tuning only).
     """
     r_des = theta_avg * speed / (cp.geometry.wheelbase + cp.ku * jnp.square(speed))
     r_max = yaw_rate_limit(cp, speed)
-    return r_des, jnp.clip(r_des, -r_max, r_max)
+    return r_des, saturate(r_des, r_max, cp.yaw_sharpness)
 
 
 def estimated_loads(cp: ControllerParams, speed: ArrayLike, ax: ArrayLike, ay: ArrayLike) -> Array:

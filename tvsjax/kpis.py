@@ -28,6 +28,11 @@ Definitions (`Trace` fields in SI units; windows in seconds of simulation time t
 - `fallback_fraction` [-]: fraction of controller steps whose allocation was not optimal.
 - `exit_speed` [m/s]: speed at the end of the manoeuvre; `max_lateral_offset` [m]:
   max |y| (path deviation proxy for straight-line tests).
+- `windup_fraction` [-]: fraction of controller steps of the manoeuvre with the anti-windup
+  clamp active (w = 0, TVS_SPEC 6): "tracks r_ref but cannot hold it" shows here (0 when the
+  trace carries no `wound_up`).
+- `torque_step_mean` [N·m]: mean |T_i[k] − T_i[k−1]| per motor and controller step (the
+  chatter metric of issue 10; ≤ 0.25 N·m is its target on the 6 m/s noisy slalom).
 """
 
 from __future__ import annotations
@@ -61,6 +66,8 @@ KPI_NAMES = (
     "fallback_fraction",
     "exit_speed",
     "max_lateral_offset",
+    "windup_fraction",
+    "torque_step_mean",
 )
 
 KPI_UNITS = {
@@ -80,6 +87,8 @@ KPI_UNITS = {
     "fallback_fraction": "-",
     "exit_speed": "m/s",
     "max_lateral_offset": "m",
+    "windup_fraction": "-",
+    "torque_step_mean": "N*m",
 }
 
 
@@ -123,6 +132,7 @@ class Trace(eqx.Module):
     brake_pressure: Array
     target_speed: Array
     alloc_status: Array
+    wound_up: Array | None = None
 
 
 def _mean(x, w):
@@ -198,6 +208,11 @@ def compute(tr: Trace, duration: Array, t_event: Array, wheelbase: Array) -> dic
     fallback_fraction = _mean(nonopt, in_run)
     exit_speed = jnp.interp(jnp.minimum(duration, t[-1]), t, speed)
     max_lateral_offset = jnp.max(jnp.abs(tr.y) * in_run)
+    if tr.wound_up is None:
+        windup_fraction = jnp.zeros((), t.dtype)
+    else:
+        windup_fraction = _mean(tr.wound_up, in_run)
+    torque_step_mean = jnp.sum(dtq) / jnp.maximum(4.0 * jnp.sum(in_run[1:]), 1.0)
     return dict(
         yaw_rms=yaw_rms,
         ay_peak=ay_peak,
@@ -215,4 +230,6 @@ def compute(tr: Trace, duration: Array, t_event: Array, wheelbase: Array) -> dic
         fallback_fraction=fallback_fraction,
         exit_speed=exit_speed,
         max_lateral_offset=max_lateral_offset,
+        windup_fraction=windup_fraction,
+        torque_step_mean=torque_step_mean,
     )

@@ -54,6 +54,11 @@ class Status(enum.IntFlag):
     INFEASIBLE = 2  # some allocation steps failed even after relaxation
     SPUN_OUT = 4  # |β| or |r| beyond the spin thresholds at some time
     NUMERICAL = 8  # a non-finite state appeared; the run was frozen at the last finite one
+    WINDUP = 16  # the anti-windup clamp was active on more than WINDUP_FRACTION of the steps
+
+
+WINDUP_FRACTION = 0.5
+"""Fraction of controller steps with w = 0 above which a run is flagged `WINDUP`."""
 
 
 class Scenario(eqx.Module):
@@ -270,6 +275,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
             brake_pressure=cmd.brake_pressure,
             target_speed=cmd.target_speed,
             alloc_status=st,
+            wound_up=cout.wound_up,
         )
         new = _Carry(
             plant=ps_new,
@@ -287,8 +293,10 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
         trace, jnp.minimum(man.duration, n_steps * period), man.t_event, cp.geometry.wheelbase
     )
     trace = decimate(trace, config.decimate)
+    flags = final.flags | jnp.where(kp["windup_fraction"] > WINDUP_FRACTION,
+                                    int(Status.WINDUP), 0).astype(final.flags.dtype)
     return SimResult(
-        trace=trace, kpis=kp, status=final.flags, final_plant=final.plant, problems=problems
+        trace=trace, kpis=kp, status=flags, final_plant=final.plant, problems=problems
     )
 
 
