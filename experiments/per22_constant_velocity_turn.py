@@ -52,9 +52,9 @@ def _settings(smoke: bool, steer_deg: float) -> dict:
                 steer_deg=steer_deg)  # fmt: skip
 
 
-def job_document(s: dict) -> dict:
-    """The simulation job of the study (`tvsjax.config` format)."""
-    return {
+def job_document(s: dict, preset: str = "per22") -> dict:
+    """The simulation job of the study (`tvsjax.config` format) with a controller preset."""
+    doc = {
         "simulation": {"duration": s["duration"], "allocation": "differentiable"},
         "scenario": [
             {
@@ -68,6 +68,9 @@ def job_document(s: dict) -> dict:
             }
         ],
     }
+    if preset != "per22":
+        doc["controller"] = {"preset": preset}
+    return doc
 
 
 def _steady(tr, i: int, t0: float, t1: float) -> dict:
@@ -84,7 +87,7 @@ def _steady(tr, i: int, t0: float, t1: float) -> dict:
     }
 
 
-def run(out: str, smoke: bool = False, steer_deg: float = 60.0) -> dict:
+def run(out: str, smoke: bool = False, steer_deg: float = 60.0, preset: str = "per22") -> dict:
     """Run the study, write the figures, summary.json and config.toml; returns the summary."""
     import matplotlib.pyplot as plt
 
@@ -95,7 +98,7 @@ def run(out: str, smoke: bool = False, steer_deg: float = 60.0) -> dict:
     from tvsjax.simulate import Status, simulate_batch
 
     s = _settings(smoke, steer_deg)
-    cfg = tcfg.parse_config(job_document(s), source="per22_constant_velocity_turn")
+    cfg = tcfg.parse_config(job_document(s, preset), source="per22_constant_velocity_turn")
     job = tcfg.build_job(cfg)
     runs = {}
     timing = {}
@@ -172,6 +175,7 @@ def run(out: str, smoke: bool = False, steer_deg: float = 60.0) -> dict:
         "tvsjax_version": __version__,
         "backend": jax.default_backend(),
         "smoke": smoke,
+        "preset": preset,
         "settings": {
             "speeds_m_s": list(s["speeds"]),
             "steer_deg": steer_deg,
@@ -203,8 +207,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--smoke", action="store_true", help="2 speeds, 2 s (for the test suite)")
     ap.add_argument("--steer-deg", type=float, default=60.0, help="steering-wheel angle [deg]")
+    ap.add_argument("--presets", default="per22",
+                    help="comma-separated controller presets (per22, per22_march, tvsjax); with "
+                    "more than one, each writes into --out/PRESET. PER's study ran per22_march "
+                    "(TVS_SPEC 6); use --steer-deg 180 so that its ceiling binds from 12 m/s")
     args = ap.parse_args(argv)
-    summary = run(args.out, smoke=args.smoke, steer_deg=args.steer_deg)
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    for preset in presets:
+        out = args.out if len(presets) == 1 else os.path.join(args.out, preset)
+        summary = run(out, smoke=args.smoke, steer_deg=args.steer_deg, preset=preset)
+        _print(summary, out)
+    return 0
+
+
+def _print(summary: dict, out: str) -> None:
+    print(f"controller preset: {summary['preset']}")
     print(f"{'target':>6s} | {'TV r [rad/s]':>12s} {'a_y [m/s2]':>10s} {'V [m/s]':>7s} "
           f"{'status':>8s} | {'no-TV r':>8s} {'a_y':>6s} {'V':>6s} {'status':>8s}")  # fmt: skip
     for r in summary["results"]:
@@ -213,8 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['speed']:6.1f} | {sa['yaw_rate']:12.3f} {sa['ay']:10.2f} {sa['speed']:7.2f} "
               f"{','.join(a['status']['flags']):>8s} | {sb['yaw_rate']:8.3f} {sb['ay']:6.2f} "
               f"{sb['speed']:6.2f} {','.join(b['status']['flags']):>8s}")  # fmt: skip
-    print(f"wrote {args.out}/summary.json, yaw_rate.png, steady.png, config.toml")
-    return 0
+    print(f"wrote {out}/summary.json, yaw_rate.png, steady.png, config.toml")
 
 
 if __name__ == "__main__":

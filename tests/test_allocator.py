@@ -433,3 +433,81 @@ def test_exact_solver_handles_yaw_target_at_a_vertex(x64):
         np.testing.assert_allclose(r.torque, vertex, atol=1e-3)
     d = al.solve(jax.tree.map(jnp.asarray, prob))
     np.testing.assert_allclose(np.asarray(d.torque), vertex, atol=1e-3)
+
+
+# ------------------------------------------------------------ the loss-aware power row (issue 10)
+
+
+def test_loss_aware_row_counts_regeneration_with_its_losses():
+    kw = _one()
+    f32 = {k: jnp.asarray(v, jnp.float32) for k, v in kw.items()}
+    per = al.build_problem(**f32)
+    la = al.build_problem(**f32, power_row="loss_aware")
+    assert per.p_coef_neg is None  # PER's row: the per22 parity form is the default
+    t = jnp.asarray([10.0, -10.0, 5.0, -5.0])
+    w = kw["omega_m"]
+    # Source: TVS_SPEC 7 note: battery power T·ω/η driving, T·ω·η regenerating
+    expect = (10 * w[0] / ETA_M - 10 * w[1] * ETA_M + 5 * w[2] / ETA_M - 5 * w[3] * ETA_M)
+    assert float(al.battery_power(la, t)) == pytest.approx(expect, rel=1e-5)
+    assert float(al.battery_power(per, t)) == pytest.approx(float(np.dot(w / ETA_M, t)),
+                                                            rel=1e-5)
+
+
+def test_loss_aware_allocation_does_not_fight_on_a_straight_road():
+    # Straight road, part throttle: u = 0, no lateral force, d·P_batt = 1.2 kW (what the
+    # no-TV car draws at 9 m/s). PER's row makes regenerating on one axle to drive the other
+    # look free; the loss-aware row must not (no negative torque), and both solvers agree.
+    x, y = arms(np.float64(0.0), np.float64(0.0))
+    om = np.array([6.63043, 6.63043, 7.95652, 7.95652]) * 9.0 / 0.2228169
+    kw = dict(lb=-np.full(4, 25.0), ub=np.full(4, 25.0), omega_m=om, c_t2f=C_T2F, arm_x=x,
+              arm_y=y, fy=np.zeros(4), J=J, u=0.0, d=0.02, p_batt=P_BATT, p_regen=P_REGEN,
+              eta_m=ETA_M, t_prev=np.zeros(4))
+    f32 = {k: jnp.asarray(v, jnp.float32) for k, v in kw.items()}
+    per = al.build_problem(**f32)
+    la = al.build_problem(**f32, power_row="loss_aware")
+    lp_per = al.solve_exact(per, kind="lp")
+    lp_la = al.solve_exact(la, kind="lp")
+    r = _solve1(la)
+    assert np.min(lp_per.torque) < -1.0  # PER's row: the LP fights (the finding of issue 10)
+    assert np.min(lp_la.torque) >= -1e-6 and float(jnp.min(r.torque)) >= 0.0
+    assert float(r.power) <= 0.02 * P_BATT * (1 + 1e-4)
+    # the same force as the exact LP of the loss-aware problem, within 0.5 % (issue 10)
+    assert float(r.force) == pytest.approx(float(lp_la.force), rel=5e-3)
+
+
+def test_loss_aware_solvers_agree_where_the_power_row_is_inactive():
+    pr, names, _ = _problems(200, seed=11)
+    inp, _ = random_inputs(200, seed=11)
+    kw = {k: jnp.asarray(v, jnp.float32) for k, v in inp.items()}
+    la = jax.vmap(lambda k: al.build_problem(**k, power_row="loss_aware"))(kw)
+    r = _solve_batch(la)
+    ex = al.solve_exact(la, kind="qp")
+    assert np.all(np.isfinite(np.asarray(r.torque)))
+    # bounds always hold; where the exact optimum leaves the power row inactive the
+    # differentiable allocator (solved on the unconstrained optimum's sign orthant) is exact
+    lb, ub = np.asarray(la.lb), np.asarray(la.ub)
+    t = np.asarray(r.torque)
+    ok = lb <= ub
+    assert np.all((t >= lb - 1e-4) | ~ok) and np.all((t <= ub + 1e-4) | ~ok)
+    inactive = (ex.power < np.asarray(la.p_hi) - 50.0) & (ex.power > np.asarray(la.p_lo) + 50.0)
+    inactive &= ex.status == 0
+    assert inactive.sum() > 20
+    np.testing.assert_allclose(t[inactive], ex.torque[inactive], atol=2e-3)
+
+
+@pytest.mark.slow
+def test_allocator_chatter_experiment_smoke(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "allocator_chatter", ROOT / "experiments" / "allocator_chatter.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--smoke", "--out", str(tmp_path)]) == 0
+    import json
+
+    s = json.loads((tmp_path / "summary.json").read_text())
+    st = s["straight_9ms"]
+    assert st["loss_aware"]["ratio_to_no_tv"] <= 1.05
+    assert st["loss_aware"]["torque_sign_changes"] == 0
+    assert st["per22"]["battery_power_w"] > st["loss_aware"]["battery_power_w"]

@@ -171,3 +171,100 @@ def test_step_gradients_finite_at_standstill(x64):
     g = jax.grad(f, argnums=(0, 1))(cp, 0.0)
     for leaf in jax.tree.leaves(g):
         assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+# --- issue 10: yaw-limit forms, smooth saturation, presets, wind-up/chatter KPIs ----------------
+
+
+def test_smooth_saturation_converges_to_the_hard_clip():
+    from tvsjax.controller import saturate
+
+    r = jnp.linspace(-3.0, 3.0, 601)
+    hard = np.clip(np.asarray(r), -1.2, 1.2)
+    np.testing.assert_array_equal(np.asarray(saturate(r, 1.2, 0.0)), hard)  # n = 0: the clip
+    prev = np.inf
+    for n in (4.0, 16.0, 64.0, 256.0):
+        err = np.max(np.abs(np.asarray(saturate(r, 1.2, n)) - hard))
+        # closed form: the largest gap is at |r_des| = r_max, r_max·(1 − 2^(−1/n))
+        assert err <= 1.2 * (1 - 2 ** (-1 / n)) * (1 + 1e-4) + 1e-6
+        assert err < prev
+        prev = err
+    # a smooth limit passes a gradient to r_max where the clip does not bind
+    g = jax.grad(lambda rm: saturate(0.5, rm, 8.0))(1.2)
+    assert float(g) > 0 and float(jax.grad(lambda rm: saturate(0.5, rm, 0.0))(1.2)) == 0.0
+
+
+def test_friction_form_and_march_preset_follow_spec_6(x64):
+    from tvsjax.controller import ControllerParams, G, yaw_limit_table, yaw_rate_limit
+
+    cp = ControllerParams.preset("per22_march")
+    # TVS_SPEC 6 (March 2022): P/I/T = 10/0/0, no K_u term, r_max = 0.8·μ(V)·g/V
+    assert (float(cp.p_gain), float(cp.i_gain), float(cp.t_gain), float(cp.ku)) == (10, 0, 0, 0)
+    assert cp.yaw_form == "friction"
+    mu = dict(zip([0, 6, 9, 12, 15, 18, 21, 25, 31],
+                  [1.9, 1.9, 1.875, 1.85, 1.8, 1.725, 1.65, 1.5, 1.5], strict=True))
+    for v in (6.0, 9.0, 12.0, 15.0, 25.0):  # μ knots: the PCHIP passes through them
+        assert float(yaw_rate_limit(cp, v)) == pytest.approx(0.8 * mu[int(v)] * G / v, rel=1e-9)
+    # exported at PER's V_target knots (max_yaw_field): the same closed form
+    tab = np.asarray(yaw_limit_table(cp))
+    assert tab[3] == pytest.approx(0.8 * 1.875 * G / 9.0, rel=1e-9)
+    assert np.isfinite(tab[0])  # V = 0: 1/V floored (FRICTION_V_MIN)
+    # PER22's table form is unchanged
+    cp0 = ControllerParams.per22()
+    assert float(yaw_rate_limit(cp0, 9.0)) == pytest.approx(1.66)
+    with pytest.raises(ValueError, match="unknown controller preset"):
+        ControllerParams.preset("per23")
+
+
+def test_march_preset_round_trips_through_toml_and_export(tmp_path):
+    import tomllib
+
+    from tvsjax import config, export
+    from tvsjax.tuning.report import controller_dict
+
+    doc = config.default_document()
+    doc["controller"] = {"preset": "per22_march"}
+    cfg = config.parse_config(doc)
+    text = config.dump_config(cfg)
+    cfg2 = config.parse_config(tomllib.loads(text))
+    cp = jax.tree.map(lambda a: a[0], config.build_job(cfg2).scenarios.controller)
+    assert cp.yaw_form == "friction" and float(cp.p_gain) == 10.0 and float(cp.ku) == 0.0
+    with pytest.raises(Exception, match="controller.preset"):
+        config.parse_config({**doc, "controller": {"preset": "nope"}})
+    # export: PER's max_yaw_field holds the friction ceiling sampled at V_target
+    from tvsjax.controller import yaw_limit_table
+
+    table = controller_dict(cp)
+    cp_back = export.controller_from_result({"controller": table})
+    np.testing.assert_allclose(np.asarray(cp_back.yaw_rmax), np.asarray(yaw_limit_table(cp)),
+                               rtol=1e-6)
+
+
+def _trace_with(torque, wound_up):
+    from tvsjax.kpis import Trace
+
+    n = torque.shape[0]
+    z = jnp.zeros(n)
+    z4 = jnp.zeros((n, 4))
+    return Trace(t=0.015 * jnp.arange(1, n + 1), x=z, y=z, psi=z, vx=z + 6.0, vy=z, r=z, ax=z,
+                 ay=z, distance=z, steer_wheel=z, delta=z, r_ref=z, r_des=z, torque=torque,
+                 lb=z4, ub=z4, fz=z4, fx=z4, fy=z4, alpha=z4, slip=z4, utilisation=z4, power=z,
+                 energy=z, pedal=z, brake_pressure=z, target_speed=z,
+                 alloc_status=jnp.zeros(n, int), wound_up=wound_up)
+
+
+def test_chatter_and_windup_kpis_on_a_recorded_sequence():
+    from tvsjax.kpis import compute
+
+    # a recorded torque sequence: FL alternates 0, 2, 0, 2, ... N·m; the rest constant
+    n = 20
+    tq = np.zeros((n, 4))
+    tq[1::2, 0] = 2.0
+    wound = np.zeros(n)
+    wound[:5] = 1.0
+    k = compute(_trace_with(jnp.asarray(tq), jnp.asarray(wound)), jnp.asarray(n * 0.015),
+                jnp.asarray(0.0), jnp.asarray(1.575))
+    # by hand: 19 steps of |ΔT| = 2 on one motor of four -> mean |ΔT| = 2·19/(4·19) = 0.5 N·m
+    assert float(k["torque_step_mean"]) == pytest.approx(0.5)
+    assert float(k["torque_chatter"]) == pytest.approx(2.0 * 19 / (n * 0.015))
+    assert float(k["windup_fraction"]) == pytest.approx(5 / 20)

@@ -6,6 +6,7 @@ import json
 import shutil
 import tomllib
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,7 +104,8 @@ def test_resume_reaches_the_same_result(uninterrupted, tmp_path):
     with pytest.raises(tune.Interrupted):
         tune.run(spec, tmp_path, progress=False, max_steps=2, validate=False)
     assert not (tmp_path / "result.json").exists()
-    with pytest.raises(UserError, match="--resume"):
+    # the library names the situation (a checkpoint exists); the CLI maps it to --resume
+    with pytest.raises(tune.CheckpointExists, match="holds a tuning checkpoint"):
         tune.run(spec, tmp_path, progress=False)
     traces0 = tune.TRACES["loss"]
     res_b = tune.run(spec, tmp_path, progress=False, resume=True, validate=True)
@@ -190,3 +192,75 @@ def test_controller_tire_alone_fits_vehicle_data():
     start = rms(tire.TireParams.per22())
     fit = tune.fit_controller_tire(data, steps=300)
     assert rms(fit.params) < min(0.1 * start, 20.0)
+
+
+# --- issue 10: fixed targets, a yaw limit that learns, the package split -----------------------
+
+
+def test_targets_do_not_move_with_the_tuned_parameters():
+    # the yaw target is the job's reference vehicle: the same for PER's controller and a
+    # controller with another K_u and r_max, on the same recorded plant signals
+    from tvsjax import manoeuvres as man
+    from tvsjax import simulate as sim
+
+    sc = sim.Scenario.default(man.constant_velocity_turn(12.0, 90.0, t_ramp=0.2, duration=1.0))
+    res = jax.vmap(lambda s: sim.simulate(s, sim.SimConfig(duration=1.0)))(
+        sim.stack_scenarios([sc]))
+    one = jax.tree.map(lambda a: a[0], res)
+    w = tune.default_spec().objective
+    other = tune.apply_theta(sc.controller, {"ku": jnp.asarray(-1.0),
+                                             "yaw_rmax": -0.5 * jnp.ones(10)})
+    a = tune.yaw_target(one, sc, w)
+    b = tune.yaw_target(one, eqx.tree_at(lambda s: s.controller, sc, other), w)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # closed form (module docstring of tvsjax.tuning.objective) at the last sample
+    tr = one.trace
+    v = float(np.hypot(tr.vx[-1], tr.vy[-1]))
+    lin = float(tr.delta[-1]) * v / (1.575 + w["target_understeer"] * v * v)
+    cap = w["target_ay"] * float(jnp.mean(sc.plant.mu_road)) / v
+    assert float(a[-1]) == pytest.approx(np.clip(lin, -cap, cap), rel=1e-3)
+
+
+def test_every_default_group_has_a_gradient():
+    # The default job's groups get a non-zero gradient on its own binding scenarios (high
+    # steer; low grip) with the smooth yaw saturation it trains with (tune.sharpness_start);
+    # shortened to 1.5 s to stay cheap.
+    doc = tomllib.loads(tune.DEFAULT_TOML)
+    doc["simulation"]["duration"] = 1.5
+    for part in ("train", "heldout"):
+        for t in doc[part]:
+            t["duration"] = 1.5
+    spec = tune.parse_spec(doc)
+    job = tune._config.build_job(spec.train)
+    f = tune.make_loss(spec, job.sim_config, sharpness=spec.tune["sharpness_start"])
+    cp0 = jax.tree.map(lambda a: a[0], job.scenarios.controller)
+    theta = tune.init_theta(spec.names, cp0)
+    names = job.names
+    pick = [names.index(n) for n in names if "16" in n or "lowgrip" in n][:2]
+    (_, _), g = f(theta, tune._take(job.scenarios, pick), jnp.ones(len(pick)))
+    for group, on in spec.groups.items():
+        if on:
+            norm = sum(float(jnp.sum(jnp.abs(g[n]))) for n in tune.GROUPS[group])
+            assert np.isfinite(norm) and norm > 1e-6, group
+
+
+def test_library_messages_speak_run_directories_not_flags(tmp_path):
+    with pytest.raises(tune.NothingToResume) as exc:
+        tune.run(small_spec(), tmp_path / "none", progress=False, resume=True)
+    assert "--" not in str(exc.value)
+    assert cli.main(["tune", "--out", str(tmp_path / "none2"), "--resume"]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["tune_ablation", "tune_robust"])
+def test_tuning_experiments_smoke(tmp_path, name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--smoke", "--out", str(tmp_path)]) == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["smoke"] is True and s["rows"]

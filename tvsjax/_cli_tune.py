@@ -37,9 +37,20 @@ def register(subparsers) -> None:
         action="store_true",
         help="skip the exact-allocator validation (the verdict then uses the differentiable one)",
     )
+    p.add_argument(
+        "--preset",
+        choices=("per22", "per22_march", "tvsjax"),
+        help="start from this controller preset (sets [controller] preset of the job)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--show-config", action="store_true", help="print the default job and exit")
     p.set_defaults(func=_run)
+
+
+def _user_error(msg: str):
+    from tvsjax._errors import UserError
+
+    return UserError(msg)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -48,7 +59,16 @@ def _run(args: argparse.Namespace) -> int:
     if args.show_config:
         sys.stdout.write(tune.DEFAULT_TOML)
         return 0
-    spec = tune.load_spec(args.job) if args.job else tune.default_spec()
+    from tvsjax import config as _config
+
+    if args.preset:
+        import tomllib
+
+        doc = _config.load_document(args.job) if args.job else tomllib.loads(tune.DEFAULT_TOML)
+        doc.setdefault("controller", {})["preset"] = args.preset
+        spec = tune.parse_spec(doc, source=args.job or "default tune job")
+    else:
+        spec = tune.load_spec(args.job) if args.job else tune.default_spec()
     try:
         res = tune.run(
             spec,
@@ -57,6 +77,10 @@ def _run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             validate=not args.no_validate,
         )
+    except tune.CheckpointExists as exc:
+        raise _user_error(f"{exc}: pass --resume to continue it or choose another --out") from None
+    except tune.NothingToResume as exc:
+        raise _user_error(f"{exc}; run without --resume to start it") from None
     except KeyboardInterrupt:
         print(
             f"tvsjax tune: interrupted; the last checkpoint is in {args.out}; continue with "
@@ -64,6 +88,14 @@ def _run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
+    terms = res.summary.get("heldout_terms", {})
+    if terms:
+        print("held-out objective terms (baseline -> tuned):")
+        for k, v in terms.items():
+            print(f"  {k:22s} {v['baseline']:10.4f} -> {v['tuned']:10.4f}")
+    knots = res.summary["yaw_limit"]["relative_change"]
+    print("yaw limit at PER's knots, relative change: "
+          + " ".join(f"{100 * x:+.0f}%" for x in knots))
     verdict = res.summary["verdict"]
     s = res.summary
     print(

@@ -1,0 +1,151 @@
+r"""The tuned parameters, the loss and ONE jitted tuner step (loss, gradient, optax update).
+
+**Transform:** every tuned value is $v = v_{PER}\,e^{\theta}$ elementwise, with the
+unconstrained θ starting at 0: positive quantities stay positive, negative polynomial
+coefficients keep their sign, an Adam step is a relative change, and exported values are v in
+the controller's own units. The optional smoothness penalty is $w\sum_i(\Delta^2\log r_i)^2$
+over the yaw-limit knots (`yaw_rmax` or `yaw_mu`).
+
+The step (`make_step`) is one `equinox.filter_jit` function of
+(θ, optimiser state, scenarios, weights, sharpness, update): simulate the minibatch with the
+smooth yaw saturation of sharpness n (`controller.saturate`; n = 0: hard clip), aggregate,
+differentiate, and apply the optax update inside the same compiled program (no eager update,
+no host sync per leaf); with `update = 0` it only evaluates (held-out sets), so one
+compilation serves the whole job (`TRACES`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+
+from tvsjax import params as _params
+from tvsjax import simulate as _sim
+from tvsjax.controller import ControllerParams
+from tvsjax.tuning import objective as _obj
+
+TRACES = {"loss": 0}
+"""How often the loss has been traced (compiled) in this process."""
+
+
+def init_theta(names, cp: ControllerParams) -> dict[str, jax.Array]:
+    """θ = 0 for every tuned leaf (v = v_PER·e^θ)."""
+    return {n: jnp.zeros_like(jnp.asarray(_params.get(cp, n))) for n in names}
+
+
+def apply_theta(cp: ControllerParams, theta: Mapping[str, jax.Array], base=None):
+    """ControllerParams with each tuned leaf v = v_base·e^θ (`base` defaults to `cp`)."""
+    base = cp if base is None else base
+    for n, th in theta.items():
+        cp = _params.set(cp, n, _params.get(base, n) * jnp.exp(th))
+    return cp
+
+
+def _smoothness(theta, cp_base, weight):
+    for name in ("yaw_rmax", "yaw_mu"):
+        if weight and name in theta:
+            logr = jnp.log(getattr(cp_base, name)) + theta[name]
+            return weight * jnp.sum(jnp.diff(logr, n=2) ** 2)
+    return 0.0
+
+
+def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
+    TRACES["loss"] += 1
+    w = dict(objective)
+    level, cvar_weight = robust
+
+    def one(s):
+        cp = apply_theta(s.controller, theta)
+        cp = eqx.tree_at(lambda c: c.yaw_sharpness, cp, jnp.asarray(sharpness, float))
+        res = _sim.simulate(eqx.tree_at(lambda q: q.controller, s, cp), sim_config)
+        total, terms = _obj.scenario_objective(res, s, w)
+        return total, terms, res.kpis, res.status
+
+    total, terms, kpis, status = jax.vmap(one)(scenarios)
+    mean = jnp.sum(weights * total) / jnp.maximum(jnp.sum(weights), 1e-12)
+    loss = mean
+    if cvar_weight:
+        loss = loss + cvar_weight * _obj.cvar(total, weights, level)
+    base = jax.tree.map(lambda a: a[0], scenarios.controller)
+    reg = _smoothness(theta, base, w["smoothness"])
+    aux = {"objective": total, "terms": terms, "kpis": kpis, "status": status}
+    return loss + reg, aux
+
+
+_loss_and_grad_jit = eqx.filter_jit(eqx.filter_value_and_grad(_loss, has_aux=True))
+
+
+def _static(spec):
+    return (tuple(sorted(spec.objective.items())),
+            (spec.tune["cvar_level"], spec.tune["cvar_weight"]))
+
+
+def make_loss(spec, sim_config: _sim.SimConfig, sharpness: float = 0.0):
+    """The jitted ((loss, aux), grad) function of θ for a batch of scenarios with weights,
+    `f(theta, scenarios, weights)` (hard clip by default); for gradient checks."""
+    objective, robust = _static(spec)
+
+    def f(theta, scenarios, weights):
+        return _loss_and_grad_jit(theta, scenarios, weights, jnp.asarray(sharpness, float),
+                                  sim_config, objective, robust)
+
+    return f
+
+
+def make_optimizer(tune: Mapping[str, Any]) -> optax.GradientTransformation:
+    """Adam with global-norm clipping, warm-up + cosine decay, `apply_if_finite`."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.1 * tune["learning_rate"],
+        peak_value=tune["learning_rate"],
+        warmup_steps=max(tune["warmup_steps"], 0),
+        decay_steps=max(tune["steps"], tune["warmup_steps"] + 1),
+        end_value=0.1 * tune["learning_rate"],
+    )
+    return optax.apply_if_finite(
+        optax.chain(optax.clip_by_global_norm(tune["clip_norm"]), optax.adam(schedule)),
+        max_consecutive_errors=1_000_000,
+    )
+
+
+def sharpness_at(tune: Mapping[str, Any], step: int) -> float:
+    """Yaw-saturation sharpness n at `step`: geometric from `sharpness_start` to
+    `sharpness_end` over the job's steps (0 when the job trains with the hard clip)."""
+    n0, n1 = tune["sharpness_start"], tune["sharpness_end"]
+    if n0 <= 0:
+        return 0.0
+    frac = step / max(tune["steps"] - 1, 1)
+    return float(n0 * (n1 / n0) ** min(frac, 1.0))
+
+
+@eqx.filter_jit
+def _step(theta, opt_state, scenarios, weights, sharpness, update, sim_config, objective,
+          robust, tune_items):
+    opt = make_optimizer(dict(tune_items))
+    (loss, aux), grad = eqx.filter_value_and_grad(_loss, has_aux=True)(
+        theta, scenarios, weights, sharpness, sim_config, objective, robust)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grad)]))
+    updates, new_state = opt.update(grad, opt_state, theta)
+    new_theta = optax.apply_updates(theta, updates)
+    keep = lambda new, old: jnp.where(update, new, old)  # noqa: E731
+    theta = jax.tree.map(keep, new_theta, theta)
+    opt_state = jax.tree.map(keep, new_state, opt_state)
+    return theta, opt_state, loss, aux, finite
+
+
+def make_step(spec, sim_config: _sim.SimConfig):
+    """(optimiser, step): `step(theta, opt_state, scenarios, weights, sharpness, update)` ->
+    (theta, opt_state, loss, aux, finite_gradient); one compiled program per shape."""
+    objective, robust = _static(spec)
+    tune_items = tuple(sorted((k, v) for k, v in spec.tune.items()))
+    opt = make_optimizer(spec.tune)
+
+    def step(theta, opt_state, scenarios, weights, sharpness, update):
+        return _step(theta, opt_state, scenarios, weights, jnp.asarray(sharpness, float),
+                     jnp.asarray(update, bool), sim_config, objective, robust, tune_items)
+
+    return opt, step

@@ -1,0 +1,103 @@
+"""Evaluation of whole scenario sets, and validation with the EXACT allocator (issue 5, 10).
+
+Sets are evaluated in padded chunks of the training batch size through the compiled tuner step
+(with `update = 0` and the hard clip), so no further compilation is needed; the exact
+allocator (qpsolvers through a host callback) runs a forward-only simulation of the baseline
+and of the tuned controller, both with the hard yaw clip: the controller as it runs on the car.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tvsjax import simulate as _sim
+from tvsjax.controller import Allocation
+from tvsjax.tuning import objective as _obj
+from tvsjax.tuning.step import apply_theta
+
+
+def take(tree, idx):
+    """Rows `idx` of every leaf (a sub-batch of scenarios)."""
+    return jax.tree.map(lambda a: a[np.asarray(idx)], tree)
+
+
+def chunks(n, size):
+    """Index chunks of exactly `size` (the last padded by repeating index 0) and weights."""
+    out = []
+    for s in range(0, n, size):
+        idx = list(range(s, min(n, s + size)))
+        wts = [1.0] * len(idx) + [0.0] * (size - len(idx))
+        idx += [0] * (size - len(idx))
+        out.append((np.asarray(idx), np.asarray(wts)))
+    return out
+
+
+def evaluate(step, theta, opt_state, scenarios, n, batch):
+    """(objective, terms, KPIs, status) per scenario of a whole set (NumPy), hard clip."""
+    objs, terms, kpis, statuses = [], [], [], []
+    for idx, wts in chunks(n, batch):
+        _, _, _, aux, _ = step(theta, opt_state, take(scenarios, idx), jnp.asarray(wts), 0.0,
+                               False)
+        keep = wts > 0
+        objs.append(np.asarray(aux["objective"])[keep])
+        terms.append({k: np.asarray(v)[keep] for k, v in aux["terms"].items()})
+        kpis.append({k: np.asarray(v)[keep] for k, v in aux["kpis"].items()})
+        statuses.append(np.asarray(aux["status"])[keep])
+    cat = lambda ds: {k: np.concatenate([d[k] for d in ds]) for k in ds[0]}  # noqa: E731
+    return np.concatenate(objs), cat(terms), cat(kpis), np.concatenate(statuses)
+
+
+def table(names, obj, terms, kpis, status):
+    """A result table (JSON-ready): per-scenario objective, terms, KPIs, status, and means."""
+    return {
+        "names": list(names),
+        "objective": [float(x) for x in obj],
+        "objective_mean": float(np.mean(obj)),
+        "terms_mean": {k: float(np.mean(v)) for k, v in terms.items()},
+        "terms": {k: [float(x) for x in v] for k, v in terms.items()},
+        "status": [int(s) for s in status],
+        "kpis": {k: [float(x) for x in v] for k, v in kpis.items()},
+    }
+
+
+@eqx.filter_jit
+def _objective_set(scenarios, theta, sim_config, objective):
+    """Objective, terms, KPIs and status of a batch (forward only, hard clip)."""
+    w = dict(objective)
+
+    def one(s):
+        cp = apply_theta(s.controller, theta)
+        cp = eqx.tree_at(lambda c: c.yaw_sharpness, cp, jnp.zeros(()))
+        res = _sim.simulate(eqx.tree_at(lambda q: q.controller, s, cp), sim_config)
+        total, terms = _obj.scenario_objective(res, s, w)
+        return total, terms, res.kpis, res.status
+
+    return jax.vmap(one)(scenarios)
+
+
+def validate_exact(spec, sets, best_theta, sim_config):
+    """Tables `{baseline,tuned}/exact/{train,heldout}` under the exact allocator.
+    `sets`: {"train": job, "heldout": job} (`config.Job`)."""
+    cfg = dataclasses.replace(sim_config, allocation=Allocation.EXACT)
+    objective = tuple(sorted(spec.objective.items()))
+    out = {}
+    zero = {k: jnp.zeros_like(v) for k, v in best_theta.items()}
+    for label, th in (("baseline", zero), ("tuned", best_theta)):
+        for part, job in sets.items():
+            obj, terms, kp, st = _objective_set(job.scenarios, th, cfg, objective)
+            out[f"{label}/exact/{part}"] = table(
+                job.names, np.asarray(obj), {k: np.asarray(v) for k, v in terms.items()},
+                {k: np.asarray(v) for k, v in kp.items()}, np.asarray(st))
+    return out
+
+
+def term_improvement(tables, alloc="exact", part="heldout"):
+    """Per objective term: baseline mean, tuned mean and the change (tuned − baseline)."""
+    b = tables[f"baseline/{alloc}/{part}"]["terms_mean"]
+    t = tables[f"tuned/{alloc}/{part}"]["terms_mean"]
+    return {k: {"baseline": b[k], "tuned": t[k], "change": t[k] - b[k]} for k in b}
