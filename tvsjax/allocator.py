@@ -69,6 +69,22 @@ Scaling: torques by `T_s`, the yaw row by its largest coefficient, the power row
 coefficient; equality-row scaling does not change the solution, so the scale factors are not
 differentiated (`stop_gradient`).
 
+**The loss-aware power row** (issue 10, `build_problem(..., power_row="loss_aware")`). PER's
+row Σ T ω/η credits regenerated power with a gain of 1/η² (TVS_SPEC 7 note); with nearly equal
+force per watt on both axles the LP then regenerates on one axle to drive the other ("fights"):
+at 9 m/s part throttle on a straight road the PER22 car draws 6.7 kW with TV against 1.2 kW
+without, every torque changing sign every step. The loss-aware row is the battery power,
+Σ max(s⁺T, s⁻T) with s⁺ = ω/η (driving) and s⁻ = ω·η (regenerating): piecewise linear and
+convex, linear on each sign orthant. The exact solver solves it exactly (split variables
+T = T⁺ + T⁻, and all 16 orthants where the split would use both halves of a motor to meet the
+regen floor). **Decision:** the differentiable solver solves the linear problem on ONE orthant,
+the sign pattern of its own power-free optimum (stage A); that is exact whenever the power row
+is inactive and on a straight road (every motor drives), and otherwise conservative (a motor
+the power row would push across zero rests at zero). An exact in-JAX enumeration of the
+kinked active sets (328 of them) matched the exact solver in float64 but selected wrong
+candidates in float32 under `jit(vmap)` and was not kept. `yaw_range` uses the exact
+orthant-wise knapsack for this row.
+
 Layout: the problem data and `build_problem` live in `tvsjax.allocation.problem`, the
 differentiable solver in `tvsjax.allocation.solver`, the exact host solver in
 `tvsjax.allocation.exact` and the random/sequential test problems in `tvsjax.allocation.cases`;
