@@ -60,6 +60,11 @@ class Status(enum.IntFlag):
     INVALID_INPUT = 16  # a parameter is non-finite or impossible (`validity`); KPIs are NaN
     OFF_PATH = 32  # path-following: left the reference path by > kpis.OFF_PATH_TOL
     SPEED_NOT_HELD = 64  # steady window: |V - V_target| above kpis.tracking's tolerance
+    WINDUP = 128  # the anti-windup clamp was active on more than WINDUP_FRACTION of the steps
+
+
+WINDUP_FRACTION = 0.5
+"""Fraction of controller steps with w = 0 above which a run is flagged `WINDUP`."""
 
 
 class Scenario(eqx.Module):
@@ -270,6 +275,7 @@ def record(t, pp: PlantParams, ps_new, pout, cmd, cout, distance) -> _kpis.Trace
         brake_pressure=cmd.brake_pressure,
         target_speed=cmd.target_speed,
         alloc_status=cout.status,
+        wound_up=cout.wound_up,
     )
 
 
@@ -349,6 +355,8 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
     invalid = _validity.invalid_code(scenario) != 0
     kp = {k: jnp.where(invalid, jnp.nan, v) for k, v in kp.items()}
     status = status | jnp.where(invalid, int(Status.INVALID_INPUT), 0)
+    status = status | jnp.where(kp["windup_fraction"] > WINDUP_FRACTION, int(Status.WINDUP),
+                                0).astype(status.dtype)  # fmt: skip
     trace = decimate(trace, config.decimate)
     return SimResult(
         trace=trace, kpis=kp, status=status, final_plant=final.plant, problems=problems

@@ -44,7 +44,11 @@ SIMULATION_KEYS = ("duration", "allocation", "delay", "decimate", "noise", "x64"
 SCENARIO_KEYS = ("kind", "name", "seed", "car", "controller", "driver")
 """Keys of a `[[scenario]]` table other than the builder's arguments."""
 
-STATIC_KEYS = {"car": ("n_substeps", "integrator"), "controller": ("period",), "driver": ()}
+STATIC_KEYS = {
+    "car": ("n_substeps", "integrator"),
+    "controller": ("period", "preset", "power_row", "yaw_form"),
+    "driver": (),
+}
 """Static (compile-time) settings, allowed in the global sections only."""
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+=-]{0,119}$")
@@ -195,8 +199,8 @@ def _base_trees(cfg_car, cfg_controller, cfg_driver, ranges=None):
     ranges = {} if ranges is None else ranges
     plant = apply_overrides(plant, "car", car, "car.", _widen(ranges, "car"))
     ctl = dict(cfg_controller)
-    period = ctl.pop("period", None)
-    cp = ControllerParams.per22() if period is None else ControllerParams.per22(period=period)
+    static = {k: ctl.pop(k) for k in ("period", "power_row", "yaw_form") if k in ctl}
+    cp = ControllerParams.preset(ctl.pop("preset", "per22"), **static)
     cp = apply_overrides(cp, "controller", ctl, "controller.", _widen(ranges, "controller"))
     dp = apply_overrides(DriverParams.default(), "driver", cfg_driver, "driver.",
                          _widen(ranges, "driver"))  # fmt: skip
@@ -215,7 +219,13 @@ def _static_value(section: str, name: str, v: Any) -> Any:
         return v
     if name == "period":
         return number(v, key, Rule(0.0, 0.1))
-    raise AssertionError(name)
+    from tvsjax.allocator import POWER_ROWS
+    from tvsjax.controller import PRESETS, YAW_FORMS
+
+    choices = {"preset": tuple(PRESETS), "power_row": POWER_ROWS, "yaw_form": YAW_FORMS}[name]
+    if v not in choices:
+        raise UserError(f"{key} = {v!r}: choose one of {', '.join(choices)}")
+    return v
 
 
 def _overrides(d: Any, section: str, where: str, *, allow_static: bool) -> dict[str, Any]:

@@ -60,6 +60,10 @@ CONTROLLER_RULES = {
     "cog_height": NONNEG,
     "rho_air": POS,
     "roll_split_front": FRACTION,
+    "yaw_mu_v": Rule(0.0, lo_closed=True, increasing=True),
+    "yaw_mu": POS,
+    "yaw_c": POS,
+    "yaw_sharpness": NONNEG,
     **SHARED_RULES,
 }
 """Allowed ranges of `ControllerParams` leaves (`cla` and the tire polynomials: any finite)."""
