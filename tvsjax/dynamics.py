@@ -233,6 +233,11 @@ def _as_integrator(v: Integrator | str) -> Integrator:
     return integrator_from(v, "PlantParams.integrator")
 
 
+def _as_surface(v: Surface | None) -> Surface:
+    """Converter of `PlantParams.surface`: None means the default uniform dry surface."""
+    return Surface.uniform() if v is None else v
+
+
 class PlantParams(eqx.Module):
     """All parameters of the plant (the car), as array leaves; PER22 defaults (`per22()`).
 
@@ -305,7 +310,7 @@ class PlantParams(eqx.Module):
     steering: SteeringParams = eqx.field(default_factory=SteeringParams.per22)
     n_substeps: int = eqx.field(static=True, default=6, converter=int)
     integrator: Integrator = eqx.field(static=True, default="ros2", converter=_as_integrator)
-    surface: Surface = eqx.field(default_factory=Surface.uniform)
+    surface: Surface = eqx.field(default_factory=Surface.uniform, converter=_as_surface)
 
     def __check_init__(self):
         if self.n_substeps < 1:
