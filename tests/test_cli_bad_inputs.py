@@ -64,6 +64,12 @@ CASES = [
     ("resume-and-force", {"s.toml": None},
      ["sweep", "{tmp}/s.toml", "--out", "{tmp}/o", "--resume", "--force"],
      ["--resume and --force exclude each other"]),
+    ("tune-out-is-a-file", {"f": "a file"}, ["tune", "--out", "{tmp}/f"],
+     ["--out", "exists and is not a directory"]),
+    ("tune-x64-job", {"t.toml": None}, ["tune", "{tmp}/t.toml", "--out", "{tmp}/o"],
+     ["simulation.x64 = true asks for float64"]),
+    ("tune-resume-nothing", {}, ["tune", "--out", "{tmp}/none", "--resume"],
+     ["nothing to resume"]),
 ]  # fmt: skip
 
 
@@ -72,6 +78,13 @@ CASES = [
 def test_bad_input_is_a_clear_error(files, argv, needles, tmp_path, capsys):
     example = None
     for name, data in files.items():
+        if data is None and argv[0] == "tune":  # the default tune job asking for float64
+            from tvsjax import tune
+
+            text = tune.DEFAULT_TOML
+            assert "[train.simulation]" in text or "[simulation]" in text
+            _write(tmp_path / name, text.replace("[simulation]", "[simulation]\nx64 = true", 1))
+            continue
         if data is None:  # a valid sweep spec: the example
             assert main(["sweep", "--example", "--out", str(tmp_path / name)]) == 0
             example = name

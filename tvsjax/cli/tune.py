@@ -43,7 +43,8 @@ def register(subparsers) -> None:
         help="start from this controller preset (sets [controller] preset of the job)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--show-config", action="store_true", help="print the default job and exit")
+    p.add_argument("--show-config", action="store_true",
+                   help="print the default job (or check and print JOB) and exit")
     p.set_defaults(func=_run)
 
 
@@ -57,7 +58,12 @@ def _run(args: argparse.Namespace) -> int:
     from tvsjax import tune
 
     if args.show_config:
-        sys.stdout.write(tune.DEFAULT_TOML)
+        if args.job:  # the given job, checked, as tvsjax reads it
+            tune.load_spec(args.job)
+            with open(args.job, encoding="utf-8") as fh:
+                sys.stdout.write(f"# {args.job}: a valid tune job\n" + fh.read())
+        else:
+            sys.stdout.write(tune.DEFAULT_TOML)
         return 0
     from tvsjax import config as _config
 

@@ -58,7 +58,7 @@ def load(out_dir: str, job_hash: str, like: dict[str, Any]):
     try:
         with open(path, encoding="utf-8") as fh:
             state = json.load(fh)
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read the tuning checkpoint ({exc})") from None
     if state.get("format") != FORMAT:
         raise UserError(f"{path}: not a tvsjax tune checkpoint (format {state.get('format')!r},"
@@ -77,8 +77,15 @@ def load(out_dir: str, job_hash: str, like: dict[str, Any]):
     history = []
     hpath = os.path.join(out_dir, HISTORY)
     if os.path.exists(hpath):
-        with open(hpath, encoding="utf-8") as fh:
-            history = [json.loads(line) for line in fh if line.strip()]
+        with open(hpath, encoding="utf-8", errors="replace") as fh:
+            lines = [line for line in fh if line.strip()]
+        for k, line in enumerate(lines):
+            try:
+                history.append(json.loads(line))
+            except json.JSONDecodeError:
+                if k < len(lines) - 1:  # only the last line can be torn by a kill mid-write
+                    raise UserError(f"{hpath}: line {k + 1} is damaged; the history cannot be "
+                                    "resumed (start the job in a new run directory)") from None
     history = [h for h in history if h["step"] <= state["step"]]
     with atomic_write(hpath, "w", encoding="utf-8") as fh:  # drop uncommitted lines
         fh.writelines(json.dumps(h, allow_nan=False) + "\n" for h in history)

@@ -18,15 +18,18 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from tvsjax import config as _config
+from tvsjax._errors import UserError
 from tvsjax._io import write_json, write_text
 from tvsjax._version import __version__
 from tvsjax.controller import ControllerParams
+from tvsjax.rundir import NotARunDir, RunDirNotWritable
 from tvsjax.tuning import checkpoint as _ckpt
 from tvsjax.tuning import report as _report
 from tvsjax.tuning import validate as _val
@@ -70,11 +73,24 @@ def run(spec: TuneSpec, out_dir, *, resume: bool = False, progress: bool = True,
     from tqdm.auto import tqdm
 
     out_dir = os.fspath(out_dir)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise NotARunDir(Path(out_dir), f"{out_dir}: exists and is not a directory")
+
+    if (spec.train.simulation.x64 or spec.heldout.simulation.x64) and not jax.config.jax_enable_x64:
+        raise UserError(
+            "simulation.x64 = true asks for float64, but JAX runs in float32 and the tuner runs "
+            "in the precision JAX was started with: enable float64 where the program starts "
+            "(the tvsjax command's global x64 option, or jax.config.update('jax_enable_x64', "
+            "True) in Python), or remove simulation.x64"
+        )
     if _ckpt.exists(out_dir) and not resume:
         raise CheckpointExists(out_dir)
     if resume and not _ckpt.exists(out_dir):
         raise NothingToResume(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as exc:
+        raise RunDirNotWritable(Path(out_dir), f"{out_dir}: cannot create it ({exc})") from None
 
     t_start = time.perf_counter()
     train = _config.build_job(spec.train)
