@@ -52,7 +52,7 @@ PARAMS = (
     "controller.yaw_rmax",
     "controller.ku",
     "controller.mu_factor_x",
-    "controller.t_motor",
+    "controller.t_max",
     "plant.t_max",
 )
 """Parameters perturbed (relative change θ, p = p0·(1 + θ))."""

@@ -260,9 +260,9 @@ class NumpyClosedLoop:
         self.cp = {
             k: g(getattr(cp, k))
             for k in (
-                "p_gain i_gain t_gain ku j_z r_eff gear_ratio c_t2f eta_m p_motor t_motor "
+                "p_gain i_gain t_gain ku izz r_eff gear c_t2f eta_m p_max t_max "
                 "omega_regen_min p_batt p_regen tau_motor k_limit mu_factor_y mu_factor_x "
-                "brake_coef mass cog_height cla rho_air roll_split_front"
+                "brake_coef mass h_cg cla rho_air roll_split_front"
             ).split()
         }
         geo = cp.geometry
@@ -342,8 +342,8 @@ class NumpyClosedLoop:
         # estimated loads
         weight = cp["mass"] * G + 0.5 * cp["rho_air"] * cp["cla"] * speed**2
         front, rear = weight * self.lr / wb / 2.0, weight * self.lf / wb / 2.0
-        dlong = cp["mass"] * st["ax"] * cp["cog_height"] / wb / 2.0
-        dlat = cp["mass"] * st["ay"] * cp["cog_height"]
+        dlong = cp["mass"] * st["ax"] * cp["h_cg"] / wb / 2.0
+        dlat = cp["mass"] * st["ay"] * cp["h_cg"]
         df = cp["roll_split_front"] * dlat / (2.0 * self.sf)
         dr = (1.0 - cp["roll_split_front"]) * dlat / (2.0 * self.sr)
         fz = np.maximum(
@@ -367,19 +367,19 @@ class NumpyClosedLoop:
         fy = cp["mu_factor_y"] * self.ctire.forces(fits, alpha, slip)[1]
         fxm = cp["mu_factor_x"] * self.ctire.fx_max(fits, alpha, cp["k_limit"], self.r_peak)
         # bounds (controller.torque_bounds)
-        omega_m = cp["gear_ratio"] * st["omega"]
+        omega_m = cp["gear"] * st["omega"]
         brake_torque = cp["brake_coef"] * brake_pressure[:, None]
         t_sl = np.maximum(fxm - np.abs(brake_torque) / cp["r_eff"], 0.0) / cp["c_t2f"]
         w = np.abs(omega_m)
-        t_pl = cp["p_motor"] * cp["eta_m"] / np.maximum(w, 1e-3)
+        t_pl = cp["p_max"] * cp["eta_m"] / np.maximum(w, 1e-3)
         decay = math.exp(-self.period / float(cp["tau_motor"])) if cp["tau_motor"] > 0 else 0.0
-        t_ml_hi = cp["t_motor"] * (1.0 - decay) + cs["t_prev"] * decay
-        t_ml_lo = -cp["t_motor"] * (1.0 - decay) + cs["t_prev"] * decay
+        t_ml_hi = cp["t_max"] * (1.0 - decay) + cs["t_prev"] * decay
+        t_ml_lo = -cp["t_max"] * (1.0 - decay) + cs["t_prev"] * decay
         t_rpm = self.plant.rpm_limit(omega_m)
         ub = np.minimum(
-            np.minimum(np.minimum(t_sl, t_pl), cp["t_motor"]), np.minimum(t_ml_hi, t_rpm)
+            np.minimum(np.minimum(t_sl, t_pl), cp["t_max"]), np.minimum(t_ml_hi, t_rpm)
         )
-        lb = np.maximum(np.maximum(-t_sl, -t_pl), np.maximum(-cp["t_motor"], t_ml_lo))
+        lb = np.maximum(np.maximum(-t_sl, -t_pl), np.maximum(-cp["t_max"], t_ml_lo))
         lb = np.where((w < cp["omega_regen_min"]) & (lb < 0), 0.001, lb)
         # moment arms, anti-windup clamp
         cl, sl, cr, sr = np.cos(th_l), np.sin(th_l), np.cos(th_r), np.sin(th_r)
@@ -402,8 +402,8 @@ class NumpyClosedLoop:
             ],
             -1,
         )
-        yaw_fy = np.sum(arm_y * fy, -1) / cp["j_z"]
-        coef = arm_x * cp["c_t2f"] / cp["j_z"]
+        yaw_fy = np.sum(arm_y * fy, -1) / cp["izz"]
+        coef = arm_x * cp["c_t2f"] / cp["izz"]
         a_hi = np.sum(np.maximum(coef * lb, coef * ub), -1) + yaw_fy
         a_lo = np.minimum(np.sum(np.minimum(coef * lb, coef * ub), -1) + yaw_fy, a_hi)
         u = np.clip(u_raw, a_lo, a_hi)

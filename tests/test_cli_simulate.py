@@ -264,4 +264,4 @@ def test_config_show_and_check(tmp_path, capsys):
     path.write_text(C.DEFAULT_TOML.replace("p_gain = 30.0", "p_gain = -30.0").replace(
         "# p_gain", "p_gain"))  # fmt: skip
     assert main(["config", "check", str(path)]) == 2
-    assert "controller.p_gain = -30.0 is outside" in capsys.readouterr().err
+    assert "controller.p_gain = -30.0 1/s is outside" in capsys.readouterr().err

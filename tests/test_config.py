@@ -106,9 +106,12 @@ BAD = [
     ("[car]\nmu_road = [1, 1]\n" + STEP, "car.mu_road: parameter 'mu_road' has shape (4,)"),
     ("[car]\nn_substeps = 0\n" + STEP, "car.n_substeps = 0 must be >= 1"),
     ("[car]\nintegrator = 'rk4'\n" + STEP, "car.integrator = 'rk4': choose one of"),
-    ("[controller]\np_gain = -1\n" + STEP, "controller.p_gain = -1.0 is outside"),
+    ("[controller]\np_gain = -1\n" + STEP,
+     "controller.p_gain = -1.0 1/s is outside the allowed range [0, inf) 1/s"),
     ("[controller]\n'yaw_v[2]' = 100\n" + STEP, "controller.yaw_v = [0.0, 3.0, 100.0"),
     ("[controller]\nperiod = 0\n" + STEP, "controller.period = 0 is outside"),
+    ("[controller]\ncog_height = 0.3\n" + STEP,
+     "controller.cog_height: 'controller.cog_height' is now 'controller.h_cg'"),
     ("[driver]\nki = -1\n" + STEP, "driver.ki = -1.0 1/m is outside the allowed range [0, inf)"),
     ("[simulation]\n", "scenario: no [[scenario]] tables"),
     ("[scenario]\nkind = 'skidpad'\n", "scenario: expected an array of tables"),
@@ -127,7 +130,7 @@ BAD = [
     ("[[scenario]]\nkind = 'skidpad'\ncar.n_substeps = 3\n", "scenario[0].car.n_substeps: a s"),
     (
         "[[scenario]]\nkind = 'skidpad'\ncontroller.p_gain = -2\n",
-        "scenario[0].controller.p_gain = -2.0 is outside",
+        "scenario[0].controller.p_gain = -2.0 1/s is outside",
     ),  # fmt: skip
     ("[[scenario]]\nkind = 'skidpad'\ndriver.kpp = 1\n", "scenario[0].driver.kpp: unknown par"),
     (

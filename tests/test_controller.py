@@ -132,7 +132,7 @@ def test_equal_split_baseline(x64):
     np.testing.assert_allclose(out.torque, 0.2 * 25.0)  # d·T_max each, within all limits
     # power-limited at speed: Σ T·ω_m/η_m <= d·P_batt
     _, out = ctl.step(cp, st, _meas(vx=25.0), 0.3, 0.0, allocation=ctl.Allocation.EQUAL)
-    omega_m = np.asarray(cp.gear_ratio) * 25.0 / 0.2228169
+    omega_m = np.asarray(cp.gear) * 25.0 / 0.2228169
     assert np.sum(np.asarray(out.torque) * omega_m) / 0.85 == pytest.approx(0.3 * 60e3, rel=1e-9)
     # braking below the regen speed: zero torque
     _, out = ctl.step(cp, st, _meas(vx=2.0), -0.8, 3.0, allocation=ctl.Allocation.EQUAL)

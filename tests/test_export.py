@@ -105,11 +105,11 @@ def test_names_map_to_the_right_fields():
     assert v["mu_factor"] == ex["mu_factor_y"] and v["mu_factor_x"] == ex["mu_factor_x"]
     assert v["s"] == [ex["geometry.sf"], ex["geometry.sr"]]
     assert v["l"] == [ex["geometry.lf"], ex["geometry.lr"]]
-    assert v["motor_limit_torque"] == [-ex["t_motor"], ex["t_motor"]]
-    assert v["motor_limit_power"] == [ex["p_motor"]] * 4
+    assert v["motor_limit_torque"] == [-ex["t_max"], ex["t_max"]]
+    assert v["motor_limit_power"] == [ex["p_max"]] * 4
     assert v["motor_efficiency"] == [ex["eta_m"]] * 4
-    assert v["t"] == 0.015 and v["RE"] == ex["r_eff"] and v["J_z"] == ex["j_z"]
-    assert v["gr"] == ex["gear_ratio"] and v["T2F"] == ex["c_t2f"]
+    assert v["t"] == 0.015 and v["RE"] == ex["r_eff"] and v["J_z"] == ex["izz"]
+    assert v["gr"] == ex["gear"] and v["T2F"] == ex["c_t2f"]
     assert v["brakecoeff"] == ex["brake_coef"] and v["Ku"] == ex["ku"]
     assert v["k_limit"] == ex["k_limit"] and v["tau"] == ex["tau_motor"]
     assert v["min_speed_regen"] == ex["omega_regen_min"]

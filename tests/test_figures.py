@@ -184,12 +184,12 @@ def test_authority_straight_line_is_symmetric_and_hits_the_motor_limit(authority
     k = int(np.argmin(np.abs(m.speed - 10.0)))
     fz = estimated_loads(cp, 10.0, 0.0, 0.0)
     fxm = np.asarray(cp.mu_factor_x * tire.fx_max(cp.tire, fz, np.zeros(4), cp.k_limit))
-    assert np.all(fxm / np.asarray(cp.c_t2f) > float(cp.t_motor))
+    assert np.all(fxm / np.asarray(cp.c_t2f) > float(cp.t_max))
     g = cp.geometry
     sf, sr, lf = float(g.sf), float(g.sr), float(g.lf)
     th = np.deg2rad(0.1061)
     arms = np.abs([sf * np.cos(-th) + lf * np.sin(-th), -sf * np.cos(th) + lf * np.sin(th), sr, sr])
-    expect = float(cp.t_motor) * float(np.sum(arms * np.asarray(cp.c_t2f)))
+    expect = float(cp.t_max) * float(np.sum(arms * np.asarray(cp.c_t2f)))
     assert m.mz_max[k, i0] == pytest.approx(expect, rel=1e-4)
     assert m.valid[k, i0] and m.steer_wheel[k, i0] == pytest.approx(0.0, abs=1e-6)
 

@@ -68,7 +68,7 @@ def test_slip_limit_is_one_sided(x64):
     omega_m = jnp.full(4, 600.0)
     t_prev = jnp.zeros(4)
     c = float(cp.c_t2f[0])
-    t_pl = float(cp.p_motor * cp.eta_m / 600.0)
+    t_pl = float(cp.p_max * cp.eta_m / 600.0)
 
     def ub(fx, brake=0.0):
         b = jnp.full(4, brake)

@@ -10,13 +10,16 @@ import pytest
 
 from tvsjax import schema
 from tvsjax._errors import UserError
+from tvsjax.controller import ControllerParams
 from tvsjax.driver import DriverParams
 from tvsjax.dynamics import PlantParams
 from tvsjax.steering import SteeringParams
 
 
 @pytest.mark.parametrize("tree", [PlantParams.per22(), DriverParams.default(),
-                                  SteeringParams.per22()], ids=["plant", "driver", "steering"])
+                                  SteeringParams.per22(), ControllerParams.per22(),
+                                  ControllerParams.preset("per22_march")],
+                         ids=["plant", "driver", "steering", "controller", "march"])
 def test_defaults_satisfy_their_own_declarations(tree):
     """Every default lies in its allowed and plausible range (a declaration that contradicts
     its own default is a typo in the declaration)."""
@@ -75,3 +78,13 @@ def test_units_and_reference():
     for leaf in schema.leaf_specs(p):
         assert f"`car.{leaf.name}`" in ref
     assert "| `driver.kp` | 1/(m/s) | [0, inf) | [0, 20] | 0.4 |" in ref
+
+
+def test_controller_beliefs_share_the_cars_names():
+    """One name per physical quantity (issue 9): every controller leaf that believes a plant
+    quantity has the plant's name and the same unit."""
+    plant, ctl = PlantParams.per22(), ControllerParams.per22()
+    shared = {"izz", "gear", "t_max", "p_max", "h_cg", "mass", "r_eff", "eta_m", "cla",
+              "rho_air", "roll_split_front", "tau_motor", "brake_coef"}
+    for name in shared:
+        assert schema.unit_of(ctl, name) == schema.unit_of(plant, name), name

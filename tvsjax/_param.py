@@ -28,6 +28,7 @@ from collections.abc import Iterator, Mapping
 from typing import Any, NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -75,16 +76,22 @@ class Spec:
         return f"{left}{lo}, {hi}{right}" + (", strictly increasing" if self.increasing else "")
 
 
+def _as_float(x: Any):
+    """A float array of the current JAX dtype; a JAX float array (or tracer) is kept as it is,
+    so a float64 leaf made under `jax.enable_x64` survives a later `dataclasses.replace`."""
+    if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+        return x
+    return jnp.asarray(x, dtype=float)
+
+
 def _converter(spec: Spec):
     if spec.per_wheel:
 
         def convert(x: Any):
-            return jnp.broadcast_to(jnp.asarray(x, dtype=float), (4,))
+            return jnp.broadcast_to(_as_float(x), (4,))
 
     else:
-
-        def convert(x: Any):
-            return jnp.asarray(x, dtype=float)
+        convert = _as_float
 
     return convert
 

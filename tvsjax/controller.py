@@ -46,6 +46,7 @@ from tvsjax import allocator as _alloc
 from tvsjax import steering as _steering
 from tvsjax import tire as _tire
 from tvsjax._numerics import safe_norm
+from tvsjax._param import param
 from tvsjax.dynamics import motor_rpm_torque_limit
 from tvsjax.kinematics import Geometry, wheel_slip
 from tvsjax.steering import SteeringParams
@@ -86,6 +87,9 @@ class ControllerParams(eqx.Module):
     """What the controller believes about the car, and its gains (TVS_SPEC 1, 6, 7, 9).
 
     Separate from the plant's parameters on purpose: the controller is a model of the car.
+    Every leaf states its unit, allowed range, plausible range, default and source on its
+    field (`tvsjax._param.param`, checked by `tvsjax.schema`); a belief about a quantity of the
+    car has the car's name for it (`izz`, `gear`, `t_max`, `p_max`, `h_cg`, as `PlantParams`).
     All fields are array leaves except `period` (the controller period [s], static because it
     sets the number of plant steps per controller step).
 
@@ -93,48 +97,90 @@ class ControllerParams(eqx.Module):
     I = 30 [1/s²], T = 100 [1/s]); `yaw_v` [m/s] and `yaw_rmax` [rad/s], the knots and values of
     the friction-limited yaw-rate spline (`V_target`, `max_yaw_field`); `ku` [s²/m] = 0.24/g.
 
-    Car model: `geometry`, `steering`, `tire` (the controller's own copies), `j_z` = 75 kg·m²
-    (`J_z`), `r_eff` [m], `gear_ratio` (4,), `c_t2f` (4,) [1/m] (`T2F`), `eta_m`, `p_motor` [W],
-    `t_motor` [N·m], `omega_regen_min` [rad/s], `p_batt`, `p_regen` [W], `tau_motor` [s] (motor
+    Car model: `geometry`, `steering`, `tire` (the controller's own copies), `izz` = 75 kg·m²
+    (`J_z`), `r_eff` [m], `gear` (4,), `c_t2f` (4,) [1/m] (`T2F`), `eta_m`, `p_max` [W],
+    `t_max` [N·m], `omega_regen_min` [rad/s], `p_batt`, `p_regen` [W], `tau_motor` [s] (motor
     response time constant of T_ML; 0 disables it), `k_limit` [-], `mu_factor_y`,
     `mu_factor_x` [-] (surface scaling of the F_y and F_xmax estimates), `brake_coef` (4,)
-    [N·m/MPa]. Load estimate: `mass` [kg], `cog_height` [m], `cla` [m²], `rho_air` [kg/m³],
+    [N·m/MPa]. Load estimate: `mass` [kg], `h_cg` [m], `cla` [m²], `rho_air` [kg/m³],
     `roll_split_front` [-] (front share of the lateral load transfer).
     """
 
-    p_gain: Array
-    i_gain: Array
-    t_gain: Array
-    yaw_v: Array
-    yaw_rmax: Array
-    ku: Array
-    geometry: Geometry
-    steering: SteeringParams
-    tire: TireParams
-    j_z: Array
-    r_eff: Array
-    gear_ratio: Array
-    c_t2f: Array
-    eta_m: Array
-    p_motor: Array
-    t_motor: Array
-    omega_regen_min: Array
-    p_batt: Array
-    p_regen: Array
-    tau_motor: Array
-    k_limit: Array
-    mu_factor_y: Array
-    mu_factor_x: Array
-    brake_coef: Array
-    mass: Array
-    cog_height: Array
-    cla: Array
-    rho_air: Array
-    roll_split_front: Array
-    yaw_mu_v: Array
-    yaw_mu: Array
-    yaw_c: Array
-    yaw_sharpness: Array
+    p_gain: Array = param(30.0, "1/s", lo=0.0, lo_open=False, plausible=(0.0, 1e4),
+                          doc="PI proportional gain P", source="TVS_SPEC 6")
+    i_gain: Array = param(30.0, "1/s^2", lo=0.0, lo_open=False, plausible=(0.0, 1e5),
+                          doc="PI integral gain I", source="TVS_SPEC 6")
+    t_gain: Array = param(100.0, "1/s", lo=0.0, lo_open=False, plausible=(0.0, 1e5),
+                          doc="tracking (back-calculation) gain T", source="TVS_SPEC 6")
+    yaw_v: Array = param((0.0, 3.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 31.0), "m/s",
+                         lo=0.0, lo_open=False, shape=None, increasing=True,
+                         doc="speed knots of the r_max table (V_target)", source="TVS_SPEC 6")
+    yaw_rmax: Array = param((1.34, 1.34, 1.34, 1.66, 1.14, 1.24, 0.754, 0.849, 0.85, 0.85),
+                            "rad/s", lo=0.0, plausible=(0.01, 20.0), shape=None,
+                            doc="r_max at the knots (max_yaw_field)", source="TVS_SPEC 6")
+    ku: Array = param(0.24 / G, "s^2/m", lo=0.0, lo_open=False, plausible=(0.0, 1.0),
+                      doc="understeer gradient of the yaw reference (0.24/g)",
+                      source="TVS_SPEC 6")
+    geometry: Geometry = eqx.field(default_factory=Geometry.per22)
+    steering: SteeringParams = eqx.field(default_factory=SteeringParams.per22)
+    tire: TireParams = eqx.field(default_factory=TireParams.per22)
+    izz: Array = param(75.0, "kg*m^2", lo=0.0, plausible=(10.0, 3000.0),
+                       doc="yaw inertia the controller assumes (J_z)", source="TVS_SPEC 1")
+    r_eff: Array = param(0.2228169, "m", lo=0.0, plausible=(0.1, 0.5),
+                         doc="effective tire radius", source="TVS_SPEC 1")
+    gear: Array = param((6.63043, 6.63043, 7.95652, 7.95652), "-", lo=0.0,
+                        plausible=(1.0, 30.0), per_wheel=True, doc="motor:wheel ratio",
+                        source="TVS_SPEC 1")
+    c_t2f: Array = param((29.0, 29.0, 35.0, 35.0), "1/m", lo=0.0, plausible=(1.0, 200.0),
+                         per_wheel=True, doc="motor torque to ground force (T2F)",
+                         source="TVS_SPEC 7")
+    eta_m: Array = param(0.85, "-", lo=0.0, hi=1.0, doc="motor efficiency", source="TVS_SPEC 1")
+    p_max: Array = param(15000.0, "W", lo=0.0, plausible=(100.0, 1e6),
+                         doc="power limit per motor", source="TVS_SPEC 7")
+    t_max: Array = param(25.0, "N*m", lo=0.0, plausible=(1.0, 500.0),
+                         doc="motor torque limit", source="TVS_SPEC 7")
+    omega_regen_min: Array = param(85.0, "rad/s", lo=0.0, lo_open=False,
+                                   plausible=(0.0, 2000.0),
+                                   doc="no negative torque below this motor speed",
+                                   source="TVS_SPEC 7")
+    p_batt: Array = param(60e3, "W", lo=0.0, plausible=(100.0, 1e7),
+                          doc="battery discharge power limit", source="TVS_SPEC 7")
+    p_regen: Array = param(10e3, "W", lo=0.0, lo_open=False, plausible=(0.0, 1e7),
+                           doc="regeneration power limit", source="TVS_SPEC 7")
+    tau_motor: Array = param(0.0, "s", lo=0.0, lo_open=False, plausible=(0.0, 1.0),
+                             doc="motor response time constant of T_ML (0: off)",
+                             source="TVS_SPEC 7")
+    k_limit: Array = param(3.461, "-", lo=0.0, plausible=(0.1, 20.0),
+                           doc="combined slip at the force peak (F_xmax)", source="TVS_SPEC 4")
+    mu_factor_y: Array = param(2.0 / 3.0, "-", lo=0.0, plausible=(0.01, 3.0),
+                               doc="surface scaling of the F_y estimate", source="TVS_SPEC 7")
+    mu_factor_x: Array = param(1.0, "-", lo=0.0, plausible=(0.01, 3.0),
+                               doc="surface scaling of the F_xmax estimate", source="TVS_SPEC 7")
+    brake_coef: Array = param((61.3278, 61.3278, 40.5366, 40.5366), "N*m/MPa", lo=0.0,
+                              lo_open=False, plausible=(0.0, 1000.0), per_wheel=True,
+                              doc="brake torque per line pressure", source="TVS_SPEC 5")
+    mass: Array = param(296.0, "kg", lo=0.0, plausible=(100.0, 1000.0),
+                        doc="mass of the load estimate", source="TVS_SPEC 1")
+    h_cg: Array = param(0.295, "m", lo=0.0, lo_open=False, plausible=(0.0, 1.0),
+                        doc="CoG height of the load estimate", source="ASSUMED")
+    cla: Array = param(2.157, "m^2", plausible=(-2.0, 10.0), doc="downforce area",
+                       source="ASSUMED")
+    rho_air: Array = param(1.225, "kg/m^3", lo=0.0, plausible=(0.5, 2.0), doc="air density")
+    roll_split_front: Array = param(0.5, "-", lo=0.0, hi=1.0, lo_open=False,
+                                    doc="front share of the lateral load transfer",
+                                    source="ASSUMED")
+    yaw_mu_v: Array = param((0.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 31.0), "m/s",
+                            lo=0.0, lo_open=False, shape=None, increasing=True,
+                            doc="speed knots of mu(V) in the friction-limited r_max",
+                            source="TVS_SPEC 6 (March 2022)")
+    yaw_mu: Array = param((1.9, 1.9, 1.875, 1.85, 1.8, 1.725, 1.65, 1.5, 1.5), "-", lo=0.0,
+                          plausible=(0.01, 5.0), shape=None,
+                          doc="mu(V) of r_max = c*mu(V)*g/V", source="TVS_SPEC 6 (March 2022)")
+    yaw_c: Array = param(0.8, "-", lo=0.0, plausible=(0.01, 5.0),
+                         doc="c of r_max = c*mu(V)*g/V", source="TVS_SPEC 6 (March 2022)")
+    yaw_sharpness: Array = param(0.0, "-", lo=0.0, lo_open=False, plausible=(0.0, 1000.0),
+                                 doc="smooth yaw saturation sharpness (0: the hard clip)",
+                                 source="issue 10")
     period: float = eqx.field(static=True, default=0.015)
     power_row: str = eqx.field(static=True, default="per22")
     yaw_form: str = eqx.field(static=True, default="table")
@@ -148,47 +194,9 @@ class ControllerParams(eqx.Module):
 
     @classmethod
     def per22(cls, **overrides) -> ControllerParams:
-        """PER22's controller as in `startup.m` (TVS_SPEC 1, 6, 7); keyword overrides."""
-        values = dict(
-            p_gain=_f(30.0),
-            i_gain=_f(30.0),
-            t_gain=_f(100.0),
-            yaw_v=_f([0.0, 3.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 31.0]),
-            yaw_rmax=_f([1.34, 1.34, 1.34, 1.66, 1.14, 1.24, 0.754, 0.849, 0.85, 0.85]),
-            ku=_f(0.24 / G),
-            geometry=Geometry.per22(),
-            steering=SteeringParams.per22(),
-            tire=TireParams.per22(),
-            j_z=_f(75.0),
-            r_eff=_f(0.2228169),
-            gear_ratio=_f([6.63043, 6.63043, 7.95652, 7.95652]),
-            c_t2f=_f([29.0, 29.0, 35.0, 35.0]),
-            eta_m=_f(0.85),
-            p_motor=_f(15000.0),
-            t_motor=_f(25.0),
-            omega_regen_min=_f(85.0),
-            p_batt=_f(60e3),
-            p_regen=_f(10e3),
-            tau_motor=_f(0.0),
-            k_limit=_f(3.461),
-            mu_factor_y=_f(2.0 / 3.0),
-            mu_factor_x=_f(1.0),
-            brake_coef=_f([61.3278, 61.3278, 40.5366, 40.5366]),
-            mass=_f(296.0),
-            cog_height=_f(0.295),
-            cla=_f(2.157),
-            rho_air=_f(1.225),
-            roll_split_front=_f(0.5),
-            yaw_mu_v=_f([0.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 31.0]),
-            yaw_mu=_f([1.9, 1.9, 1.875, 1.85, 1.8, 1.725, 1.65, 1.5, 1.5]),
-            yaw_c=_f(0.8),
-            yaw_sharpness=_f(0.0),
-        )
-        unknown = set(overrides) - set(values) - {"period", "power_row", "yaw_form"}
-        if unknown:
-            raise TypeError(f"unknown ControllerParams field(s): {sorted(unknown)}")
-        values.update(overrides)
-        return cls(**values)
+        """PER22's controller as in `startup.m` (TVS_SPEC 1, 6, 7): the field defaults;
+        keyword overrides (an unknown name is a TypeError naming it)."""
+        return cls(**overrides)
 
     @classmethod
     def preset(cls, name: str, **overrides) -> ControllerParams:
@@ -344,8 +352,8 @@ def estimated_loads(cp: ControllerParams, speed: ArrayLike, ax: ArrayLike, ay: A
     weight = cp.mass * G + 0.5 * cp.rho_air * cp.cla * jnp.square(speed)
     front = weight * geo.lr / L / 2.0
     rear = weight * geo.lf / L / 2.0
-    dlong = cp.mass * ax * cp.cog_height / L / 2.0
-    dlat = cp.mass * ay * cp.cog_height
+    dlong = cp.mass * ax * cp.h_cg / L / 2.0
+    dlat = cp.mass * ay * cp.h_cg
     dlat_f = cp.roll_split_front * dlat / (2.0 * geo.sf)
     dlat_r = (1.0 - cp.roll_split_front) * dlat / (2.0 * geo.sr)
     fz = jnp.stack(
@@ -396,14 +404,14 @@ def torque_bounds(
     t_sl = jnp.maximum(fx_max - jnp.abs(brake_torque) / cp.r_eff, 0.0) / cp.c_t2f
     w = jnp.abs(omega_m)
     w_safe = jnp.maximum(w, 1e-3)
-    t_pl = cp.p_motor * cp.eta_m / w_safe
+    t_pl = cp.p_max * cp.eta_m / w_safe
     pos = cp.tau_motor > 0
     decay = jnp.where(pos, jnp.exp(-cp.period / jnp.where(pos, cp.tau_motor, 1.0)), 0.0)
-    t_ml_hi = cp.t_motor * (1.0 - decay) + t_prev * decay
-    t_ml_lo = -cp.t_motor * (1.0 - decay) + t_prev * decay
+    t_ml_hi = cp.t_max * (1.0 - decay) + t_prev * decay
+    t_ml_lo = -cp.t_max * (1.0 - decay) + t_prev * decay
     t_rpm = motor_rpm_torque_limit(omega_m)
-    ub = jnp.minimum(jnp.minimum(jnp.minimum(t_sl, t_pl), cp.t_motor), jnp.minimum(t_ml_hi, t_rpm))
-    lb = jnp.maximum(jnp.maximum(-t_sl, -t_pl), jnp.maximum(-cp.t_motor, t_ml_lo))
+    ub = jnp.minimum(jnp.minimum(jnp.minimum(t_sl, t_pl), cp.t_max), jnp.minimum(t_ml_hi, t_rpm))
+    lb = jnp.maximum(jnp.maximum(-t_sl, -t_pl), jnp.maximum(-cp.t_max, t_ml_lo))
     lb = jnp.where((w < cp.omega_regen_min) & (lb < 0), 0.001, lb)
     return lb, ub
 
@@ -411,7 +419,7 @@ def torque_bounds(
 def _equal_split(cp: ControllerParams, d, lb, ub, omega_m):
     """No-TV baseline: T_i = d·T_max on every motor, clipped to [lb, ub], then scaled so the
     electrical power stays within [−p_regen, d·p_batt] (d >= 0) or [d·p_regen, 0] (d < 0)."""
-    t = jnp.clip(d * cp.t_motor, lb, ub)
+    t = jnp.clip(d * cp.t_max, lb, ub)
     power = jnp.sum(t * omega_m) / cp.eta_m
     hi = jnp.where(d >= 0, d * cp.p_batt, 0.0)
     lo = jnp.where(d >= 0, -cp.p_regen, d * cp.p_regen)
@@ -477,13 +485,13 @@ def step(
     fy = cp.mu_factor_y * fy
     fxm = cp.mu_factor_x * _tire.fx_max(cp.tire, fz, slips.alpha, cp.k_limit)
 
-    omega_m = cp.gear_ratio * meas.omega
+    omega_m = cp.gear * meas.omega
     brake_torque = cp.brake_coef * brake_pressure
     lb, ub = torque_bounds(cp, fxm, omega_m, brake_torque, state.t_prev)
 
     arm_x, arm_y = moment_arms(cp, theta_l, theta_r)
-    yaw_from_fy = jnp.sum(arm_y * fy) / cp.j_z
-    coef = arm_x * cp.c_t2f / cp.j_z
+    yaw_from_fy = jnp.sum(arm_y * fy) / cp.izz
+    coef = arm_x * cp.c_t2f / cp.izz
     a_hi = jnp.sum(jnp.maximum(coef * lb, coef * ub)) + yaw_from_fy
     a_lo = jnp.sum(jnp.minimum(coef * lb, coef * ub)) + yaw_from_fy
     a_lo = jnp.minimum(a_lo, a_hi)
@@ -498,7 +506,7 @@ def step(
         arm_x=arm_x,
         arm_y=arm_y,
         fy=fy,
-        J=cp.j_z,
+        J=cp.izz,
         u=u,
         d=d,
         p_batt=cp.p_batt,

@@ -77,17 +77,17 @@ def _point(cp: ControllerParams, speed, ay, pedal, sw_table, theta_table):
     _, fy = _tire.tire_forces(cp.tire, fz, sl.alpha, sl.slip)
     fy = cp.mu_factor_y * fy
     fxm = cp.mu_factor_x * _tire.fx_max(cp.tire, fz, sl.alpha, cp.k_limit)
-    omega_m = cp.gear_ratio * omega
+    omega_m = cp.gear * omega
     steady = eqx.tree_at(lambda c: c.tau_motor, cp, jnp.zeros_like(cp.tau_motor))
     lb, ub = _ctl.torque_bounds(steady, fxm, omega_m, jnp.zeros(4), jnp.zeros(4))
     arm_x, arm_y = _ctl.moment_arms(cp, th_l, th_r)
     prob = _alloc.build_problem(
         lb=lb, ub=ub, omega_m=omega_m, c_t2f=cp.c_t2f, arm_x=arm_x, arm_y=arm_y, fy=fy,
-        J=cp.j_z, u=0.0, d=pedal, p_batt=cp.p_batt, p_regen=cp.p_regen, eta_m=cp.eta_m,
+        J=cp.izz, u=0.0, d=pedal, p_batt=cp.p_batt, p_regen=cp.p_regen, eta_m=cp.eta_m,
         t_prev=jnp.zeros(4), omega_regen_min=cp.omega_regen_min,
     )  # fmt: skip
     a = _alloc.yaw_range(prob)
-    mz = cp.j_z * (a - prob.yaw_offset)
+    mz = cp.izz * (a - prob.yaw_offset)
     valid = jnp.all(fz > 0) & inside
     return mz[0], mz[1], sw, valid
 

@@ -28,6 +28,7 @@ from tvsjax.config.rules import (
     MIN_DURATION,
     NONNEG,
     SHARED_RULES,
+    renamed_message,
 )
 from tvsjax.config.values import Rule, flatten, integer, number, reject_unknown, type_name
 from tvsjax.config.values import table as as_table
@@ -140,6 +141,9 @@ def apply_overrides(tree, section: str, overrides: Mapping[str, Any], where: str
     widen = {} if widen is None else widen
     for name, value in overrides.items():
         key = f"{where}{name}"
+        old = renamed_message(key, f"{section}.{name}")
+        if old is not None:
+            raise UserError(old)
         try:
             tree = _params.set(tree, name, value)
         except UserError as exc:

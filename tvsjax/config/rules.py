@@ -34,39 +34,9 @@ SHARED_RULES = {
 }
 """Rules for the sub-models that the car and the controller both carry."""
 
-CONTROLLER_RULES = {
-    "p_gain": NONNEG,
-    "i_gain": NONNEG,
-    "t_gain": NONNEG,
-    "yaw_v": Rule(0.0, lo_closed=True, increasing=True),
-    "yaw_rmax": POS,
-    "ku": NONNEG,
-    "j_z": POS,
-    "r_eff": POS,
-    "gear_ratio": POS,
-    "c_t2f": POS,
-    "eta_m": Rule(0.0, 1.0),
-    "p_motor": POS,
-    "t_motor": POS,
-    "omega_regen_min": NONNEG,
-    "p_batt": POS,
-    "p_regen": NONNEG,
-    "tau_motor": NONNEG,
-    "k_limit": POS,
-    "mu_factor_y": POS,
-    "mu_factor_x": POS,
-    "brake_coef": NONNEG,
-    "mass": POS,
-    "cog_height": NONNEG,
-    "rho_air": POS,
-    "roll_split_front": FRACTION,
-    "yaw_mu_v": Rule(0.0, lo_closed=True, increasing=True),
-    "yaw_mu": POS,
-    "yaw_c": POS,
-    "yaw_sharpness": NONNEG,
-    **SHARED_RULES,
-}
-"""Allowed ranges of `ControllerParams` leaves (`cla` and the tire polynomials: any finite)."""
+CONTROLLER_RULES = dict(SHARED_RULES)
+"""Ranges of the controller's sub-model leaves (`geometry.*`, `tire.*`); its own leaves declare
+theirs on their fields (`tvsjax.controller.ControllerParams`)."""
 
 BUILDER_ARG_RULES = {
     "speed": Rule(0.0, 40.0, lo_closed=True),
@@ -87,3 +57,25 @@ BUILDER_ARG_RULES = {
 }
 """Ranges of manoeuvre builder arguments [m/s, s, Hz, m, deg/s, deg]; keys starting with `t_`
 (event times [s]) must be >= 0 and before the manoeuvre's end."""
+
+
+RENAMED = {
+    "controller.cog_height": "controller.h_cg",
+    "controller.gear_ratio": "controller.gear",
+    "controller.t_motor": "controller.t_max",
+    "controller.p_motor": "controller.p_max",
+    "controller.j_z": "controller.izz",
+}
+"""Parameter names of earlier versions and their names now: the controller's beliefs are named
+like the car's quantities (`PlantParams`), one name per physical quantity."""
+
+
+def renamed_message(key: str, name: str) -> str | None:
+    """The error message for an old parameter name (`RENAMED`, e.g. name
+    "controller.cog_height" given at `key`), or None if `name` is not an old one."""
+    base = name.split("[", 1)[0]
+    new = RENAMED.get(base)
+    if new is None:
+        return None
+    return (f"{key}: '{base}' is now '{new}' (the controller's belief is named like the car's "
+            "quantity); rename the key")

@@ -20,6 +20,7 @@ from tvsjax import params as _params
 from tvsjax import schema
 from tvsjax._errors import UserError
 from tvsjax.config import integer, number, reject_unknown
+from tvsjax.config.rules import renamed_message
 from tvsjax.kpis import KPI_NAMES
 
 DESIGNS = ("grid", "random", "lhs", "sobol")
@@ -55,16 +56,6 @@ KNOWN_UNITS = {
     "plant.geometry.sr": "m",
     "plant.tire.lambda_mux": "-",
     "plant.tire.lambda_muy": "-",
-    "controller.p_gain": "1/s",
-    "controller.i_gain": "1/s^2",
-    "controller.t_gain": "-",
-    "controller.ku": "s^2/m",
-    "controller.yaw_rmax": "rad/s",
-    "controller.mu_factor_x": "-",
-    "controller.mu_factor_y": "-",
-    "controller.mass": "kg",
-    "controller.cog_height": "m",
-    "controller.j_z": "kg*m^2",
     "controller.tire.lambda_mux": "-",
     "controller.tire.lambda_muy": "-",
     "manoeuvre.v0": "m/s",
@@ -277,6 +268,9 @@ def _parameter(i: int, t: Any, design: str, base) -> Parameter:
             f"{where}.name = {name!r}: must start with one of "
             f"{', '.join(g + '.' for g in GROUPS)}{hint}"
         )
+    old = renamed_message(f"{where}.name", name)
+    if old is not None:
+        raise UserError(old)
     try:
         _params.get(base, name)
     except UserError as exc:

@@ -130,7 +130,7 @@ class LoopTrace(eqx.Module):
 
 def _equal(cp: ControllerParams, d, lb, ub, omega_m):
     """No-TV split (as the controller's baseline): d·T_max per motor in [lb, ub], power-scaled."""
-    t = jnp.clip(d * cp.t_motor, lb, ub)
+    t = jnp.clip(d * cp.t_max, lb, ub)
     power = jnp.sum(t * omega_m) / cp.eta_m
     hi = jnp.where(d >= 0, d * cp.p_batt, 0.0)
     over = power > hi
@@ -154,7 +154,7 @@ def run_loop(sc: LoopScenario, duration: float,
     plant0 = _dyn.PlantState.initial(man.v0, params=pp0)
     carry0 = (plant0, _ctl.ControllerState.initial(), _drv.DriverState.initial(),
               TractionState.initial(man.v0), jnp.zeros(4), jnp.zeros(()))
-    f_full = jnp.sum(cp.c_t2f * cp.t_motor)
+    f_full = jnp.sum(cp.c_t2f * cp.t_max)
 
     def body(carry, k):
         ps, cs, ds, ts, t_prev, dist = carry
@@ -176,7 +176,7 @@ def run_loop(sc: LoopScenario, duration: float,
         ub = jnp.minimum(prob.ub, cap)
         lb = jnp.minimum(prob.lb, ub)
         prob = eqx.tree_at(lambda p: (p.lb, p.ub), prob, (lb, ub))
-        omega_m = cp.gear_ratio * ps.omega
+        omega_m = cp.gear * ps.omega
         d = cmd.pedal
         # PER: LP with yaw, or equal split without
         res_lp = _alloc.solve(prob)
