@@ -312,22 +312,23 @@ def tracking(tr: Trace, man, duration: Array) -> dict[str, Array]:
 
 KPI_APPLIES: dict[str, tuple[str, ...] | None] = {
     "ay_steady": ("constant_velocity_turn", "step_steer", "ramp_steer",
-                  "constant_steer_increasing_speed", "skidpad"),
+                  "constant_steer_increasing_speed", "skidpad", "constant_radius"),
     "yaw_gain": ("constant_velocity_turn", "step_steer", "ramp_steer",
                  "constant_steer_increasing_speed"),
     "understeer_gradient": ("ramp_steer", "constant_steer_increasing_speed",
-                            "constant_velocity_turn"),
+                            "constant_velocity_turn", "constant_radius"),
     "responsiveness": ("constant_velocity_turn", "step_steer", "ramp_steer", "sine_steer",
-                       "sine_with_dwell", "impulse_steer"),
+                       "sine_with_dwell", "impulse_steer", "sine_step", "fishhook"),
     "time_to_75m": ("acceleration",),
     "reached_75m": ("acceleration",),
-    "braking_distance": ("braking", "split_mu_braking"),
-    "stopped": ("braking", "split_mu_braking"),
-    "max_lateral_offset": ("acceleration", "braking", "split_mu_braking"),
-    "path_error": ("skidpad", "double_lane_change", "split_mu_braking"),
+    "braking_distance": ("braking", "split_mu_braking", "split_mu_braking_no_steerback"),
+    "stopped": ("braking", "split_mu_braking", "split_mu_braking_no_steerback"),
+    "max_lateral_offset": ("acceleration", "braking", "split_mu_braking",
+                           "split_mu_braking_no_steerback"),
+    "path_error": ("skidpad", "double_lane_change", "split_mu_braking", "constant_radius"),
     "speed_error": ("constant_velocity_turn", "step_steer", "ramp_steer",
                     "constant_steer_increasing_speed", "sine_steer", "sine_with_dwell",
-                    "impulse_steer", "double_lane_change", "skidpad"),
+                    "impulse_steer", "double_lane_change", "skidpad", "sine_step", "fishhook"),
 }  # fmt: skip
 """Manoeuvre kinds each KPI means something for (a KPI not listed applies to every kind). The
 others still get a finite value inside jit (the tuner needs one); reports show them as null.
