@@ -101,6 +101,40 @@ KPI_UNITS = {
 }
 
 
+TRACE_UNITS = {
+    "t": "s",
+    "x": "m",
+    "y": "m",
+    "psi": "rad",
+    "vx": "m/s",
+    "vy": "m/s",
+    "r": "rad/s",
+    "ax": "m/s^2",
+    "ay": "m/s^2",
+    "distance": "m",
+    "steer_wheel": "rad",
+    "delta": "rad",
+    "r_ref": "rad/s",
+    "r_des": "rad/s",
+    "torque": "N*m",
+    "lb": "N*m",
+    "ub": "N*m",
+    "fz": "N",
+    "fx": "N",
+    "fy": "N",
+    "alpha": "rad",
+    "slip": "-",
+    "utilisation": "-",
+    "power": "W",
+    "energy": "J",
+    "pedal": "-",
+    "brake_pressure": "MPa",
+    "target_speed": "m/s",
+    "alloc_status": "-",
+}
+"""Unit of each `Trace` field in the CSV files (per-wheel columns share their field's unit)."""
+
+
 class Trace(eqx.Module):
     """Time series of one run at the controller rate, each of shape (n,) or (n, 4).
 

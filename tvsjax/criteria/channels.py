@@ -44,6 +44,7 @@ import numpy as np
 from jax import Array
 
 from tvsjax._errors import UserError
+from tvsjax.kpis import TRACE_UNITS
 
 WHEELS = ("fl", "fr", "rl", "rr")
 SCALAR_CHANNELS = (
@@ -61,21 +62,11 @@ SCALAR_CHANNELS = (
 )
 WHEEL_CHANNELS = ("fy", "alpha", "fz", "wheel_speed")
 CHANNEL_UNITS = {
-    "t": "s",
-    "steer_wheel": "rad",
-    "vx": "m/s",
-    "vy": "m/s",
-    "r": "rad/s",
-    "ax": "m/s^2",
-    "ay": "m/s^2",
-    "delta": "rad",
-    "psi": "rad",
-    "y": "m",
-    "brake_pressure": "MPa",
-    "fy": "N",
-    "alpha": "rad",
-    "fz": "N",
-    "wheel_speed": "rad/s",
+    **{k: TRACE_UNITS[k] for k in (
+        "t", "steer_wheel", "vx", "vy", "r", "ax", "ay", "delta", "psi", "y", "brake_pressure",
+        "fy", "alpha", "fz"
+    )},
+    "wheel_speed": "rad/s",  # logged by cars, not in the simulated trace
 }
 
 
