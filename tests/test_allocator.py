@@ -495,6 +495,27 @@ def test_loss_aware_solvers_agree_where_the_power_row_is_inactive():
     np.testing.assert_allclose(t[inactive], ex.torque[inactive], atol=2e-3)
 
 
+def test_loss_aware_solver_is_exact_where_the_power_row_binds():
+    # Where the battery-power limit binds, the optimum often regenerates on an inner wheel to
+    # pay for the outer ones: a sign orthant the power-free optimum does not have. The
+    # differentiable allocator finds the orthant from the power multiplier (a bisection on
+    # the dual) and must then equal the exact QP (qpsolvers, all orthants); 2e-3 N·m is the
+    # float32 tolerance of the inactive case above. (Before this, 28 % of the held-out tune
+    # steps were yaw-relaxed by the differentiable allocator and none by the exact one.)
+    inp, _ = random_inputs(400, seed=12)
+    kw = {k: jnp.asarray(v, jnp.float32) for k, v in inp.items()}
+    la = jax.vmap(lambda k: al.build_problem(**k, power_row="loss_aware"))(kw)
+    r = _solve_batch(la)
+    ex = al.solve_exact(la, kind="qp")
+    t = np.asarray(r.torque)
+    binds = (ex.power >= np.asarray(la.p_hi) - 1.0) & (ex.status == 0)
+    binds &= ex.power > np.asarray(la.p_lo) + 50.0
+    regen = binds & np.any(ex.torque < -1e-3, axis=1)
+    assert binds.sum() > 15 and regen.sum() > 5
+    np.testing.assert_allclose(t[binds], ex.torque[binds], atol=2e-3)
+    assert np.all(np.asarray(r.status)[binds] == 0)
+
+
 @pytest.mark.slow
 def test_allocator_chatter_experiment_smoke(tmp_path):
     import importlib.util

@@ -267,6 +267,77 @@ def _yaw_range_kinked(a, pp, pn, lb, ub, plo, phi):
             (fix_hi, t_hi))
 
 
+def _t_kinked(nu, mu, tref, c, a, pp, pn, eps, lb, ub):
+    """Minimiser over the box of the Lagrangian of the loss-aware problem (scaled) with yaw
+    multiplier ν and power multiplier μ ≥ 0 (upper power bound):
+    ε/2 (t − t_ref)² − (c + ν a)·t + μ Σ max(p⁺t, p⁻t), separable; p⁺ ≥ p⁻, so each motor's
+    term is convex with a kink at 0: the positive branch where it is > 0, else the negative
+    branch where it is < 0, else 0 (the dead zone), then clipped."""
+    g = c + nu * a
+    vp = tref + (g - mu * pp) / eps
+    vn = tref + (g - mu * pn) / eps
+    return jnp.clip(jnp.where(vp > 0, vp, jnp.where(vn < 0, vn, 0.0)), lb, ub)
+
+
+def _nu_kinked(mu, tref, c, a, pp, pn, eps, lb, ub, b):
+    """Exact ν with a·t(ν, μ) = b (clipped into its range) for `_t_kinked`: a·t is monotone
+    piecewise linear in ν with breakpoints where a branch meets lb, 0 or ub (24 of them), so
+    evaluating it there and interpolating in the bracket is exact (like `_stage_a`)."""
+    nz = a != 0
+    sa = jnp.where(nz, a, 1.0)
+    xs = jnp.stack([lb, ub, jnp.zeros_like(lb)])  # (3, 4)
+    slopes = jnp.stack([pp, pn])  # (2, 4)
+    bps = (eps * (xs[:, None, :] - tref) - c + mu * slopes[None, :, :]) / sa  # (3, 2, 4)
+    bps = jnp.where(nz, bps, 0.0).reshape(-1)  # (24,)
+    tk = jax.vmap(lambda nu: _t_kinked(nu, mu, tref, c, a, pp, pn, eps, lb, ub))(bps)
+    phi = tk @ a
+    below, above = phi <= b, phi >= b
+    inf = jnp.asarray(jnp.inf, a.dtype)
+    has_lo, has_hi = jnp.any(below), jnp.any(above)
+    nu_lo = jnp.where(has_lo, jnp.max(jnp.where(below, bps, -inf)), jnp.min(bps))
+    nu_hi = jnp.where(has_hi, jnp.min(jnp.where(above, bps, inf)), jnp.max(bps))
+    phi_lo = jnp.where(has_lo, jnp.max(jnp.where(below, phi, -inf)), b)
+    phi_hi = jnp.where(has_hi, jnp.min(jnp.where(above, phi, inf)), b)
+    dphi = phi_hi - phi_lo
+    ok = dphi > 0
+    frac = jnp.where(ok, (b - phi_lo) / jnp.where(ok, dphi, 1.0), 0.0)
+    return nu_lo + jnp.clip(frac, 0.0, 1.0) * (nu_hi - nu_lo)
+
+
+_MU_RANGE = (1e-6, 1e4)
+"""Bracket of the scaled power multiplier searched by `_dual_orthant` (scaled units: c, p and
+the torques are O(1), ε = O(0.01), so μ ≈ c/p = O(1) binds; the bracket is ~10 decades wide)."""
+_MU_ITERATIONS = 24
+
+
+def _dual_orthant(tref, c, a, pp, pn, eps, lb, ub, b, phi):
+    """Sign pattern (True: t ≥ 0) of the loss-aware optimum when the UPPER power bound binds.
+
+    The dual h(μ) = max_ν min_t L(t, ν, μ) is concave, and its slope P(t(ν*(μ), μ)) − P_hi is
+    non-increasing in μ, so a bisection on log μ over `_MU_RANGE` (fixed `_MU_ITERATIONS`
+    steps) finds the multiplier; the inner ν is exact (`_nu_kinked`). Only the signs are used:
+    the linear solver then solves the problem exactly on that orthant and is what is
+    differentiated. Not differentiated itself (callers pass stop-gradient data).
+    """
+    def power(lmu):
+        mu = jnp.exp(lmu)
+        nu = _nu_kinked(mu, tref, c, a, pp, pn, eps, lb, ub, b)
+        t = _t_kinked(nu, mu, tref, c, a, pp, pn, eps, lb, ub)
+        return jnp.sum(_pk(pp, pn, t)), t
+
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        over = power(mid)[0] > phi
+        return jnp.where(over, mid, lo), jnp.where(over, hi, mid)
+
+    dt = a.dtype
+    lo0 = jnp.asarray(np.log(_MU_RANGE[0]), dt)
+    hi0 = jnp.asarray(np.log(_MU_RANGE[1]), dt)
+    _, hi = jax.lax.fori_loop(0, _MU_ITERATIONS, body, (lo0, hi0))
+    return power(hi)[1] >= 0
+
+
 def _first_index(mask):
     """Index of the first True of a 1-D mask (0 if none), by a min-reduction: XLA:CPU has
     been seen to mis-select with argmin/argmax of these candidate arrays inside jit(vmap)."""
@@ -461,15 +532,15 @@ def solve(problem: AllocationProblem, config: AllocatorConfig | None = None) -> 
 def _solve_loss_aware(problem: AllocationProblem, config: AllocatorConfig) -> AllocationResult:
     """`solve` for the loss-aware power row Σ max(p⁺T, p⁻T) (issue 10).
 
-    The row is linear on each sign orthant of T. **Decision:** the orthant is the sign pattern
-    of the level-3 minimiser WITHOUT the power row (stage A on the full box, yaw at the
-    level-2 target computed with the exact loss-aware yaw range), and the problem is solved
-    exactly on that orthant's box with that orthant's slopes by the linear solver. Where the
-    optimum lies in that orthant (always on a straight road: the unconstrained optimum drives
-    every motor, so no motor regenerates to pay for another; and whenever the power row is
-    inactive) this is the exact optimum; where the power row pushes a motor across zero it
-    rests at zero instead (a feasible, slightly conservative allocation). The mismatch against
-    the exact loss-aware solver (`solve_exact`, all orthants) is measured in
+    The row is linear on each sign orthant of T. **Decision:** the problem is solved exactly
+    on one orthant's box with that orthant's slopes by the linear solver (the differentiated
+    part). The orthant is the sign pattern of the level-3 minimiser WITHOUT the power row
+    (stage A on the full box, yaw at the level-2 target computed with the exact loss-aware yaw
+    range) where that minimiser meets the power limit (then it is the optimum; always on a
+    straight road at part throttle), else the sign pattern at the power multiplier of
+    `_dual_orthant` (the upper power bound binds). A binding regen floor keeps the power-free
+    orthant (a feasible, possibly conservative allocation). The mismatch against the exact
+    loss-aware solver (`solve_exact`, all orthants) is measured in tests/test_allocator.py and
     experiments/allocator_chatter.py. The status flags are those of the orthant problem.
     """
     sg = jax.lax.stop_gradient
@@ -477,10 +548,15 @@ def _solve_loss_aware(problem: AllocationProblem, config: AllocatorConfig) -> Al
     dt = prob.lb.dtype
     eps = jnp.asarray(config.weight, dt)
     s = _scale(prob, jnp.asarray(config.prev_mix, dt))
-    lb, ub, _, _, _, _, b, _ = _levels(s, config.relax_tol)
-    nu_a = _stage_a(*(sg(x) for x in (s.tref, s.c, s.a, eps, lb, ub, b)))
-    t_a, _ = _t_of(nu_a, 0.0, sg(s.tref), sg(s.c), sg(s.a), sg(s.p), sg(eps), sg(lb), sg(ub))
-    sigma = sg(t_a >= 0)
+    lb, ub, _, phi, _, _, b, _ = _levels(s, config.relax_tol)
+    g = [sg(x) for x in (s.tref, s.c, s.a, s.p, s.pn, eps, lb, ub, b, phi)]
+    tref_, c_, a_, pp_, pn_, eps_, lb_, ub_, b_, phi_ = g
+    nu_a = _stage_a(tref_, c_, a_, eps_, lb_, ub_, b_)
+    t_a, _ = _t_of(nu_a, 0.0, tref_, c_, a_, pp_, eps_, lb_, ub_)
+    ptol = _rtol(dt) * (1.0 + jnp.sum(jnp.abs(pp_ * t_a)))
+    over = jnp.sum(_pk(pp_, pn_, t_a)) > phi_ + ptol
+    sigma_dual = _dual_orthant(tref_, c_, a_, pp_, pn_, eps_, lb_, ub_, b_, phi_)
+    sigma = sg(jnp.where(over, sigma_dual, t_a >= 0))
     lo, hi = _orthant_box(sigma, problem.lb, problem.ub)
     lin = AllocationProblem(
         lb=lo, ub=hi, c_t2f=problem.c_t2f, direction=problem.direction, a_eq=problem.a_eq,
