@@ -1,8 +1,10 @@
 """Does the TV car fight itself or chatter? PER's power row against the loss-aware row (issue 10).
 
 Two closed-loop cases, each with the torque vectoring controller under PER's power row
-(`per22`, TVS_SPEC 7) and under the loss-aware row (`loss_aware`: battery power T·ω/η driving,
-T·ω·η regenerating), and the no-TV car (equal split):
+(`per22`, TVS_SPEC 7), under the loss-aware row (battery power T·ω/η driving, T·ω·η
+regenerating) evaluated at the measured wheel speeds (`loss_aware_measured`) and at the
+free-rolling wheel speeds (`loss_aware`: the `tvsjax` preset, `controller.POWER_SPEEDS`), and
+the no-TV car (equal split):
 
 - straight road at 9 m/s, the driver holding the speed (part throttle): mean battery power
   [W] after 0.5 s, the ratio to the no-TV car, and the motor-torque sign changes (|T| > 1e-3 N·m);
@@ -32,15 +34,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+VARIANTS = {"per22": ("per22", "measured"), "loss_aware_measured": ("loss_aware", "measured"),
+            "loss_aware": ("loss_aware", "free_rolling")}
+"""Variant name -> (controller.power_row, controller.power_speed)."""
 
-def _run(man, duration, power_row, allocation, noise=(0.0, 0.0, 0.0, 0.0), weight=0.01,
+
+def _run(man, duration, variant, allocation, noise=(0.0, 0.0, 0.0, 0.0), weight=0.01,
          record=False):
     from tvsjax import simulate as sim
     from tvsjax.allocator import AllocatorConfig
     from tvsjax.controller import ControllerParams
 
     sc = sim.Scenario.default(man)
-    sc = eqx.tree_at(lambda s: s.controller, sc, ControllerParams.per22(power_row=power_row))
+    row, speed = VARIANTS[variant]
+    sc = eqx.tree_at(lambda s: s.controller, sc,
+                     ControllerParams.per22(power_row=row, power_speed=speed))
     cfg = sim.SimConfig(duration=duration, allocation=allocation, noise=noise,
                         record_allocation=record, allocator=AllocatorConfig(weight=weight))
     return sim.simulate_batch(sim.stack_scenarios([sc]), cfg)
@@ -57,7 +65,7 @@ def straight(duration):
     keep = t > 0.5
     p_base = float(np.mean(np.asarray(base.trace.power[0])[keep]))
     out["no_tv"] = {"battery_power_w": p_base}
-    for row in ("per22", "loss_aware"):
+    for row in VARIANTS:
         r = _run(m, duration, row, Allocation.DIFFERENTIABLE)
         tq = np.asarray(r.trace.torque[0])[keep]
         sgn = np.sign(np.where(np.abs(tq) > 1e-3, tq, 0.0))
@@ -77,7 +85,7 @@ def slalom(duration, weight):
     wheel_noise = 0.002 * 6.0 / 0.2228169  # 0.2 % of the wheel speed at 6 m/s [rad/s]
     noise = (0.0, 0.0, wheel_noise, 0.0)
     out = {}
-    for row in ("per22", "loss_aware"):
+    for row in VARIANTS:
         r = _run(m, duration, row, Allocation.DIFFERENTIABLE, noise=noise, weight=weight,
                  record=True)
         tq = np.asarray(r.trace.torque[0])

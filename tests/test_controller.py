@@ -268,3 +268,34 @@ def test_chatter_and_windup_kpis_on_a_recorded_sequence():
     assert float(k["torque_step_mean"]) == pytest.approx(0.5)
     assert float(k["torque_chatter"]) == pytest.approx(2.0 * 19 / (n * 0.015))
     assert float(k["windup_fraction"]) == pytest.approx(5 / 20)
+
+
+def test_power_row_at_free_rolling_wheel_speeds(x64):
+    # `power_speed = "free_rolling"` (the tvsjax preset): the power row's slopes come from the
+    # free-rolling wheel speeds g·v_long/r_eff (kinematics of the measured body motion), not
+    # from the measured ω, which a motor's own torque raises through its slip within one step
+    # (controller.POWER_SPEEDS). Source: power_slopes (TVS_SPEC 7 note), s⁺ = ω/η for ω ≥ 0.
+    from tvsjax.allocator import power_slopes
+    from tvsjax.kinematics import wheel_slip
+    from tvsjax.steering import tire_angles
+
+    cp = ctl.ControllerParams.preset("tvsjax")
+    assert cp.power_row == "loss_aware" and cp.power_speed == "free_rolling"
+    st = ctl.ControllerState.initial()
+    meas = _meas(vx=12.0, sw=math.radians(20.0), ay=3.0, r=0.3)
+    meas = ctl.Measurement(**{**vars(meas), "omega": meas.omega * jnp.asarray([1.08, 1.0, 1.03,
+                                                                             1.0])})
+    _, out = ctl.step(cp, st, meas, 0.3, 0.0)
+    th_l, th_r = tire_angles(cp.steering, meas.steer_wheel)
+    steer4 = jnp.stack([th_l, th_r, 0.0, 0.0])
+    v_long = wheel_slip(cp.geometry, meas.vx, meas.vy, meas.r, steer4, meas.omega,
+                        cp.r_eff).v_long
+    s_pos, _ = power_slopes(cp.gear * v_long / cp.r_eff, cp.eta_m)
+    np.testing.assert_allclose(np.asarray(out.problem.p_coef), np.asarray(s_pos), rtol=1e-9)
+    # PER22 (measured): the slopes of the measured speeds, which differ by the slip
+    _, out_m = ctl.step(ctl.ControllerParams.per22(power_row="loss_aware"), st, meas, 0.3, 0.0)
+    s_meas, _ = power_slopes(cp.gear * meas.omega, cp.eta_m)
+    np.testing.assert_allclose(np.asarray(out_m.problem.p_coef), np.asarray(s_meas), rtol=1e-9)
+    assert float(out_m.problem.p_coef[0]) > 1.05 * float(out.problem.p_coef[0])
+    with pytest.raises(ValueError, match="power_speed"):
+        ctl.ControllerParams.per22(power_speed="slip")

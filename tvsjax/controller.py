@@ -59,6 +59,17 @@ YAW_FORMS = ("table", "friction")
 """Forms of the yaw-rate limit r_max(V): PER22's PCHIP table (`yaw_v`, `yaw_rmax`) or the
 friction-limited c·μ(V)·g/V of PER's March 2022 controller (`yaw_mu_v`, `yaw_mu`, `yaw_c`)."""
 
+POWER_SPEEDS = ("measured", "free_rolling")
+"""Wheel speeds in the allocator's power row (`ControllerParams.power_speed`): the measured
+ω (PER22, TVS_SPEC 7) or the free-rolling ω₀ = g·v_long/r_eff of each wheel from the measured
+body motion and steer (also in the allocator's no-regen-below-ω_regen_min rule). Issue 10:
+with the measured ω, a motor's torque raises its own slip and so its power-row coefficient
+within one step, and the loss-aware LP, which prefers the slowest
+wheel at part throttle, alternates between motors every step: 4.8 N·m mean |ΔT| on the 6 m/s
+slalom even without noise; with ω₀ 0.26 N·m. The row then omits the slip power T·(ω − ω₀)/η,
+at most the slip ratio (k_limit) of the drive power; the plant's battery power, energy KPIs and
+the objective use the true ω)."""
+
 FRICTION_V_MIN = 0.5
 """Speed floor [m/s] of the friction form's 1/V (at 0.5 m/s the ceiling is ~30 rad/s: no limit)."""
 
@@ -66,7 +77,7 @@ PRESETS = {
     "per22": {},
     "per22_march": {"p_gain": 10.0, "i_gain": 0.0, "t_gain": 0.0, "ku": 0.0,
                     "yaw_form": "friction", "yaw_c": 0.8},
-    "tvsjax": {"power_row": "loss_aware"},
+    "tvsjax": {"power_row": "loss_aware", "power_speed": "free_rolling"},
 }
 """Named controllers (`ControllerParams.preset`); values override `ControllerParams.per22()`."""
 
@@ -90,8 +101,9 @@ class ControllerParams(eqx.Module):
     Every leaf states its unit, allowed range, plausible range, default and source on its
     field (`tvsjax._param.param`, checked by `tvsjax.schema`); a belief about a quantity of the
     car has the car's name for it (`izz`, `gear`, `t_max`, `p_max`, `h_cg`, as `PlantParams`).
-    All fields are array leaves except `period` (the controller period [s], static because it
-    sets the number of plant steps per controller step).
+    All fields are array leaves except the static settings: `period` (the controller period
+    [s], it sets the number of plant steps per controller step), `power_row` (`POWER_ROWS`),
+    `power_speed` (`POWER_SPEEDS`) and `yaw_form` (`YAW_FORMS`).
 
     Gains and reference (tuning targets): `p_gain`, `i_gain`, `t_gain` (P = 30 [1/s],
     I = 30 [1/s²], T = 100 [1/s]); `yaw_v` [m/s] and `yaw_rmax` [rad/s], the knots and values of
@@ -184,8 +196,12 @@ class ControllerParams(eqx.Module):
     period: float = eqx.field(static=True, default=0.015)
     power_row: str = eqx.field(static=True, default="per22")
     yaw_form: str = eqx.field(static=True, default="table")
+    power_speed: str = eqx.field(static=True, default="measured")
 
     def __check_init__(self):
+        if self.power_speed not in POWER_SPEEDS:
+            raise ValueError(f"power_speed must be one of {POWER_SPEEDS}, got "
+                             f"{self.power_speed!r}")
         if self.power_row not in _alloc.POWER_ROWS:
             raise ValueError(f"power_row must be one of {_alloc.POWER_ROWS}, got "
                              f"{self.power_row!r}")
@@ -208,7 +224,8 @@ class ControllerParams(eqx.Module):
           (TVS_SPEC 6): no K_u term (K_u = 0: r_des = θ_avg·V/L), the friction-limited form
           r_max = 0.8·μ(V)·g/V, P/I/T = 10/0/0 (PER's power row).
         - `tvsjax`: where the tuner starts: PER22's gains, table and K_u with the loss-aware
-          power row (issue 10: the allocation does not fight itself).
+          power row evaluated at the free-rolling wheel speeds (issue 10: the allocation does
+          not fight itself and does not alternate between motors; `POWER_SPEEDS`).
         """
         base = dict(PRESETS[name]) if name in PRESETS else None
         if base is None:
@@ -498,10 +515,14 @@ def step(
     u = jnp.clip(u_raw, a_lo, a_hi)
     w = ((u_raw < a_hi) & (u_raw > a_lo)).astype(u.dtype)
 
+    if cp.power_speed == "free_rolling":
+        omega_row = cp.gear * slips.v_long / cp.r_eff
+    else:
+        omega_row = omega_m
     problem = _alloc.build_problem(
         lb=lb,
         ub=ub,
-        omega_m=omega_m,
+        omega_m=omega_row,
         c_t2f=cp.c_t2f,
         arm_x=arm_x,
         arm_y=arm_y,

@@ -40,7 +40,8 @@ def controller_dict(cp: ControllerParams) -> dict[str, Any]:
 
 def controller_static(cp: ControllerParams) -> dict[str, Any]:
     """The static (non-array) controller settings, as the TOML `[controller]` keys."""
-    return {"yaw_form": cp.yaw_form, "power_row": cp.power_row, "period": float(cp.period)}
+    return {"yaw_form": cp.yaw_form, "power_row": cp.power_row, "power_speed": cp.power_speed,
+            "period": float(cp.period)}
 
 
 def knot_movement(cp0: ControllerParams, cp1: ControllerParams) -> dict[str, Any]:
