@@ -64,11 +64,12 @@ POWER_SPEEDS = ("measured", "free_rolling")
 ω (PER22, TVS_SPEC 7) or the free-rolling ω₀ = g·v_long/r_eff of each wheel from the measured
 body motion and steer (also in the allocator's no-regen-below-ω_regen_min rule). Issue 10:
 with the measured ω, a motor's torque raises its own slip and so its power-row coefficient
-within one step, and the loss-aware LP, which prefers the slowest
-wheel at part throttle, alternates between motors every step: 4.8 N·m mean |ΔT| on the 6 m/s
-slalom even without noise; with ω₀ 0.26 N·m. The row then omits the slip power T·(ω − ω₀)/η,
-at most the slip ratio (k_limit) of the drive power; the plant's battery power, energy KPIs and
-the objective use the true ω)."""
+within one step, and the loss-aware LP, which prefers the slowest wheel at part throttle,
+alternates between motors every step: 4.8 N·m mean |ΔT| on the 6 m/s slalom even without
+noise, 0.29 N·m with ω₀ (4 s, 0.2 % wheel-speed noise; experiments/allocator_chatter.py). The
+row then omits the slip power T·(ω − ω₀)/η, the wheel's slip ratio κ of its drive power (a few
+% below the force peak); the plant's battery power, the energy KPIs and the objective use the
+true ω."""
 
 FRICTION_V_MIN = 0.5
 """Speed floor [m/s] of the friction form's 1/V (at 0.5 m/s the ceiling is ~30 rad/s: no limit)."""
