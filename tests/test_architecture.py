@@ -31,7 +31,7 @@ LAYERS: dict[int, tuple[str, ...]] = {
     1: (
         "steering", "kinematics", "tire", "surface", "motor", "dynamics", "integrators",
         "controller", "allocator", "allocation", "traction", "estimation", "driver",
-        "manoeuvres", "simulate", "kpis", "params", "validity",
+        "manoeuvres", "circuits", "simulate", "kpis", "params", "validity",
     ),
     2: ("tiredata",),
     3: ("config", "schema"),

@@ -34,7 +34,10 @@ Definitions (`Trace` fields in SI units; windows in seconds of simulation time t
 - `torque_step_mean` [N·m]: mean |T_i[k] − T_i[k−1]| per motor and controller step (the
   chatter metric of issue 10; ≤ 0.25 N·m is its target on the 6 m/s noisy slalom).
 - `path_error` [m], `speed_error` [m/s]: how far the run left its reference path and its
-  target speed (`tracking`, which needs the manoeuvre; the others come from `compute`).
+  target speed; `path_time` [s]: the time at which the distance travelled reaches the length
+  of the reference path ahead of the start (the lap time of `track`, the skidpad's laps;
+  the duration if never) (`tracking`, which needs the manoeuvre; the others come from
+  `compute`).
 
 `KPI_APPLIES` / `applies` say which KPIs mean something for which manoeuvre kind; outputs
 for people report the others as null.
@@ -75,6 +78,7 @@ KPI_NAMES = (
     "torque_step_mean",
     "path_error",
     "speed_error",
+    "path_time",
 )
 
 KPI_UNITS = {
@@ -98,6 +102,7 @@ KPI_UNITS = {
     "torque_step_mean": "N*m",
     "path_error": "m",
     "speed_error": "m/s",
+    "path_time": "s",
 }
 
 
@@ -288,7 +293,7 @@ SPEED_TOL = 1.0
 SPEED_TOL_REL = 0.1
 """Relative speed tolerance of `SPEED_NOT_HELD` (of the target speed); the larger one counts."""
 
-TRACKING_NAMES = ("path_error", "speed_error")
+TRACKING_NAMES = ("path_error", "speed_error", "path_time")
 """The KPIs of `KPI_NAMES` that `tracking` computes (`compute` the others)."""
 
 
@@ -319,13 +324,17 @@ def path_distance(x: Array, y: Array, path_x: Array, path_y: Array) -> Array:
 def tracking(tr: Trace, man, duration: Array) -> dict[str, Array]:
     """How well the run followed the manoeuvre's reference (ONE run, inside jit).
 
-    - `path_error` [m]: max distance of the CoG from the reference path over the manoeuvre,
-      for path-following manoeuvres (`man.path_w` = 1: skidpad, lane change, split-μ); 0 for
-      the others.
+    - `path_error` [m]: max distance of the CoG from the reference path over the manoeuvre
+      until the path's end is reached (`path_time`; beyond it the driver has nothing to
+      follow), for path-following manoeuvres (`man.path_w` = 1: skidpad, lane change, split-μ,
+      track); 0 for the others.
     - `speed_error` [m/s]: mean |V − V_target| over the last `STEADY_WINDOW` s of the
       manoeuvre at the samples where the driver tracks a speed (pedal not overridden,
       `pedal_w` < 0.5); 0 where it never does (acceleration, braking).
     - `speed_tolerance` [m/s]: max(`SPEED_TOL`, `SPEED_TOL_REL`·mean target speed) there.
+    - `path_time` [s]: first time the distance travelled reaches the path's length ahead of
+      its vertex nearest the start point (0, 0) (interpolated; `duration` if never; for
+      manoeuvres without a path the straight default path, 405 m, is rarely reached).
 
     `man` is the run's `tvsjax.manoeuvres.Manoeuvre`; `duration` the manoeuvre's length [s].
     """
@@ -333,15 +342,21 @@ def tracking(tr: Trace, man, duration: Array) -> dict[str, Array]:
 
     t = tr.t
     in_run = t <= duration + 1e-9
+    start = jnp.argmin(jnp.hypot(man.path_x, man.path_y))
+    ahead = man.path_s[-1] - man.path_s[start]
+    t_path, reached = _first_crossing(t, tr.distance, ahead, in_run)
+    path_time = jnp.where(reached, t_path, duration)
     dist = path_distance(tr.x, tr.y, man.path_x, man.path_y)
-    path_error = jnp.where(man.path_w > 0.5, jnp.max(jnp.where(in_run, dist, 0.0)), 0.0)
+    on_path = in_run & (t <= path_time)
+    path_error = jnp.where(man.path_w > 0.5, jnp.max(jnp.where(on_path, dist, 0.0)), 0.0)
     _, pw = _man.pedal_at(man, t)  # elementwise in t
     steady = in_run & (t >= duration - STEADY_WINDOW) & (pw < 0.5)
     w = steady.astype(t.dtype)
     speed = safe_norm(tr.vx, tr.vy)
     speed_error = _mean(jnp.abs(speed - tr.target_speed), w)
     tol = jnp.maximum(SPEED_TOL, SPEED_TOL_REL * _mean(tr.target_speed, w))
-    return dict(path_error=path_error, speed_error=speed_error, speed_tolerance=tol)
+    return dict(path_error=path_error, speed_error=speed_error, speed_tolerance=tol,
+                path_time=path_time)
 
 
 KPI_APPLIES: dict[str, tuple[str, ...] | None] = {
@@ -356,13 +371,16 @@ KPI_APPLIES: dict[str, tuple[str, ...] | None] = {
     "time_to_75m": ("acceleration",),
     "reached_75m": ("acceleration",),
     "braking_distance": ("braking", "split_mu_braking", "split_mu_braking_no_steerback"),
+    "path_time": ("skidpad", "double_lane_change", "track"),
     "stopped": ("braking", "split_mu_braking", "split_mu_braking_no_steerback"),
     "max_lateral_offset": ("acceleration", "braking", "split_mu_braking",
                            "split_mu_braking_no_steerback"),
-    "path_error": ("skidpad", "double_lane_change", "split_mu_braking", "constant_radius"),
+    "path_error": ("skidpad", "double_lane_change", "split_mu_braking", "constant_radius",
+                   "track"),
     "speed_error": ("constant_velocity_turn", "step_steer", "ramp_steer",
                     "constant_steer_increasing_speed", "sine_steer", "sine_with_dwell",
-                    "impulse_steer", "double_lane_change", "skidpad", "sine_step", "fishhook"),
+                    "impulse_steer", "double_lane_change", "skidpad", "sine_step", "fishhook",
+                    "track"),
 }  # fmt: skip
 """Manoeuvre kinds each KPI means something for (a KPI not listed applies to every kind). The
 others still get a finite value inside jit (the tuner needs one); reports show them as null.

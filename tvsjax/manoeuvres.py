@@ -15,7 +15,8 @@ Builders (seed `001_3dbf06bbdda76268.txt` section 4.1 and PER's own Simulink stu
 `ramp_steer` (circle test with increasing SWA at constant velocity, 4.1.6), `constant_steer_
 increasing_speed` (4.1.5), `sine_steer`, `sine_with_dwell`, `impulse_steer` (4.1.3),
 `double_lane_change`, `skidpad` (constant radius, 4.1.4, path-following), `acceleration`
-(75 m), `braking` (full brake, 4.1.7) and `split_mu_braking` (4.1.1).
+(75 m), `braking` (full brake, 4.1.7), `split_mu_braking` (4.1.1) and `track` (laps of a
+closed circuit from a centre-line file or the built-in autocross-like lap, issue 10).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from tvsjax import circuits as _circuits
 from tvsjax._errors import UserError
 
 N_STEER = 160
@@ -501,6 +503,36 @@ def constant_radius(
     )
 
 
+def track(
+    speed: float = 12.0,
+    centreline: str = "",
+    laps: float = 1.0,
+    duration: float | None = None,
+) -> Manoeuvre:
+    """Laps of a closed circuit, path-following at the constant target `speed` [m/s].
+
+    `centreline`: a file of x, y points [m] (`tvsjax.circuits.read_centreline`), or "" for
+    the built-in autocross-like lap (`tvsjax.circuits.builtin_circuit`). The centre line is
+    closed, moved so that it starts at the origin heading +x (the car's start pose),
+    resampled to equal arc length, repeated `laps` times (`tvsjax.circuits.lap_path`) and
+    preceded by 5 m of straight entry. `duration` defaults to 1.25 × the
+    laps' length / `speed`. KPI `path_time`: the time to cover the laps (`tvsjax.kpis`)."""
+    if not (speed > 0):
+        raise UserError(f"track: speed must be > 0 m/s, got {speed}")
+    if not (0 < laps <= 5):
+        raise UserError(f"track: laps must be in (0, 5], got {laps}")
+    x, y = (_circuits.builtin_circuit() if centreline == ""
+            else _circuits.read_centreline(centreline))
+    n_entry = 8
+    xr, yr, length = _circuits.lap_path(x, y, laps, N_PATH - n_entry, name=centreline)
+    xe = np.linspace(-5.0, 0.0, n_entry, endpoint=False)
+    if duration is None:
+        duration = 1.25 * laps * length / speed
+    return make(duration=duration, v0=speed, path=(np.concatenate([xe, xr]),
+                                                   np.concatenate([np.zeros(n_entry), yr])),
+                lookahead_time=0.35, lookahead_min=3.0)
+
+
 BUILDERS = {
     "constant_velocity_turn": constant_velocity_turn,
     "step_steer": step_steer,
@@ -518,6 +550,7 @@ BUILDERS = {
     "split_mu_braking_no_steerback": split_mu_braking_no_steerback,
     "fishhook": fishhook,
     "constant_radius": constant_radius,
+    "track": track,
 }
 """Manoeuvre kind -> builder, used by the TOML configuration."""
 

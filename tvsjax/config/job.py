@@ -264,6 +264,10 @@ def _builder_arg(v: Any, key: str, name: str, annotation: Any) -> Any:
         if not isinstance(v, bool):
             raise UserError(f"{key}: expected true or false, got {type_name(v)} ({v!r})")
         return v
+    if annotation is str:
+        if not isinstance(v, str):
+            raise UserError(f"{key}: expected a string, got {type_name(v)} ({v!r})")
+        return v
     rule = BUILDER_ARG_RULES.get(name, Rule(0.0, lo_closed=True) if name.startswith("t_") else None)
     return number(v, key, rule)
 
@@ -271,6 +275,9 @@ def _builder_arg(v: Any, key: str, name: str, annotation: Any) -> Any:
 def _fmt(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
+    if isinstance(v, str):
+        stem = re.sub(r"[^A-Za-z0-9_.+=-]", "_", v.rsplit("/", 1)[-1])
+        return stem[:40] or "builtin"
     return f"{v:g}"
 
 
