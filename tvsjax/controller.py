@@ -15,7 +15,8 @@ the measurements and the driver's inputs and runs, in order:
    (TVS_SPEC 7), the anti-windup clamp of u to [a⁻, a⁺] (general form of TVS_SPEC 6);
 6. allocation through `tvsjax.allocator` (differentiable by default; exact qpsolvers for
    validation), or the no-torque-vectoring baseline (equal split of the pedal torque, same
-   limits);
+   limits); with `ControllerParams.allocation_mode = "slipmin"` the torques are instead those
+   of slip-minimisation allocation (`slipmin_allocation`, seed 002) on the same problem;
 7. zero torque when braking (d < 0) with the motor below 85 rad/s.
 
 Conventions (TVS_SPEC 0): SAE axes, r > 0 right turn, wheel order FL, FR, RL, RR, torques in
@@ -29,6 +30,10 @@ N·m at the motor shaft, positive driving.
   mechanical braking cannot produce lb > ub from the slip limit alone;
 - the tracking term uses the clamped u that was sent to the allocator (the spec reassigns u
   when it clamps it).
+
+Why this file is long: it is the controller of TVS_SPEC 6–7, its parameter declarations (one
+documented `param()` per belief or gain) and its stages, kept together so that one step reads
+top to bottom; the allocators themselves live in `allocator` / `allocation`.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ from tvsjax import steering as _steering
 from tvsjax import tire as _tire
 from tvsjax._numerics import safe_norm
 from tvsjax._param import param
+from tvsjax.allocation import slipmin as _sm
 from tvsjax.dynamics import motor_rpm_torque_limit
 from tvsjax.kinematics import Geometry, wheel_slip
 from tvsjax.steering import SteeringParams
@@ -61,6 +67,13 @@ friction-limited c·μ(V)·g/V of PER's March 2022 controller (`yaw_mu_v`, `yaw_
 
 FRICTION_V_MIN = 0.5
 """Speed floor [m/s] of the friction form's 1/V (at 0.5 m/s the ceiling is ~30 rad/s: no limit)."""
+
+ALLOCATION_MODES = ("lp", "slipmin")
+"""Values of `ControllerParams.allocation_mode`: PER's force-maximising LP of TVS_SPEC 7
+(`allocator.solve`, default) or slip-minimisation allocation (`slipmin_allocation`)."""
+
+MU_BELIEF_MIN = 1e-3
+"""Floor [-] of the friction belief handed to slip-min allocation (μ ≤ 0 is invalid input)."""
 
 PRESETS = {
     "per22": {},
@@ -87,6 +100,8 @@ class ControllerParams(eqx.Module):
     """What the controller believes about the car, and its gains (TVS_SPEC 1, 6, 7, 9).
 
     Separate from the plant's parameters on purpose: the controller is a model of the car.
+    Static settings: `period`, `power_row` (TVS_SPEC 7 power row), `yaw_form` (r_max form) and
+    `allocation_mode` (`ALLOCATION_MODES`: "lp" PER's LP, "slipmin" slip-minimisation).
     Every leaf states its unit, allowed range, plausible range, default and source on its
     field (`tvsjax._param.param`, checked by `tvsjax.schema`); a belief about a quantity of the
     car has the car's name for it (`izz`, `gear`, `t_max`, `p_max`, `h_cg`, as `PlantParams`).
@@ -184,6 +199,7 @@ class ControllerParams(eqx.Module):
     period: float = eqx.field(static=True, default=0.015)
     power_row: str = eqx.field(static=True, default="per22")
     yaw_form: str = eqx.field(static=True, default="table")
+    allocation_mode: str = eqx.field(static=True, default="lp")
 
     def __check_init__(self):
         if self.power_row not in _alloc.POWER_ROWS:
@@ -191,6 +207,9 @@ class ControllerParams(eqx.Module):
                              f"{self.power_row!r}")
         if self.yaw_form not in YAW_FORMS:
             raise ValueError(f"yaw_form must be one of {YAW_FORMS}, got {self.yaw_form!r}")
+        if self.allocation_mode not in ALLOCATION_MODES:
+            raise ValueError(f"allocation_mode must be one of {ALLOCATION_MODES}, got "
+                             f"{self.allocation_mode!r}")
 
     @classmethod
     def per22(cls, **overrides) -> ControllerParams:
@@ -442,6 +461,7 @@ def step(
     *,
     allocation: Allocation = Allocation.DIFFERENTIABLE,
     allocator_config: _alloc.AllocatorConfig | None = None,
+    slipmin_config: _sm.SlipMinConfig | None = None,
 ) -> tuple[ControllerState, ControllerOutput]:
     """One controller step (TVS_SPEC 6–7). Pure; single vehicle; vmap to batch.
 
@@ -454,6 +474,9 @@ def step(
         brake_pressure: brake-line pressure [MPa].
         allocation: differentiable (default), exact (validation) or equal split (no TV).
         allocator_config: settings of the differentiable allocator.
+        slipmin_config: settings of slip-min allocation (`cp.allocation_mode = "slipmin"`;
+            default `SlipMinConfig.closed_loop()`). With `allocation` EXACT, slip-min is solved
+            exactly too.
 
     Returns the next state and the step's outputs (motor torque command first).
 
@@ -525,6 +548,11 @@ def step(
             res = _alloc.exact_callback(problem)
         torque = res.torque
         status = jnp.asarray(res.status, dtype=jnp.int32)
+        if cp.allocation_mode == "slipmin":
+            sm_res = slipmin_allocation(cp, problem, res, d, fz, fy, slipmin_config,
+                                        exact=allocation is Allocation.EXACT)
+            torque = sm_res.torque
+            status = status | sm_res.status
 
     # TVS_SPEC 7: no torque when braking below the regen speed (build_problem applies the same
     # rule inside the allocation; here it also covers the equal-split baseline)
@@ -549,3 +577,44 @@ def step(
         problem=problem,
     )
     return new_state, out
+
+
+def slipmin_allocation(
+    cp: ControllerParams,
+    problem: _alloc.AllocationProblem,
+    per: _alloc.AllocationResult,
+    d: ArrayLike,
+    fz: ArrayLike,
+    fy: ArrayLike,
+    config: _sm.SlipMinConfig | None = None,
+    *,
+    exact: bool = False,
+) -> _sm.SlipMinResult:
+    r"""Slip-minimisation allocation (seed 002 §2.2.6; `tvsjax.allocation.slipmin`) of one step.
+
+    The same problem as PER's LP (TVS_SPEC 7: bounds lb/ub incl. T_SL, power row, yaw row with
+    the controller's clamped target u), the same demand:
+
+    - demanded force $F_d = d\,\sum_i C_{T2F,i} T_{max}$ [N] (the pedal as a fraction of the
+      full motor force), clipped by `slipmin.demand_within_reach` to PER's maximal force at
+      PER's reachable yaw target (`per` = the LP's result of this step), so slip-min delivers
+      what PER would where the demand exceeds it, and less utilisation where it does not;
+    - yaw: PER's yaw target (`per.yaw_target`), an elastic equality with penalty
+      `config.yaw_penalty` (0 frees the yaw moment: no yaw controller);
+    - utilisation against the controller's beliefs: capacity μ̂_i F̂_z,i with
+      μ̂_i = μ_x(F̂_z,i)·`mu_factor_x` (the friction it believes, floored at `MU_BELIEF_MIN`),
+      F̂_z = `fz` (`estimated_loads`) and F̂_y = `fy` (its lateral estimate, combined variant).
+
+    `exact`: the same QP solved on the host in float64 (`slipmin_exact_callback`, validation;
+    not differentiable). Returns the `SlipMinResult` (torque (4,) N·m, status bits of
+    `SlipMinStatus`, which share 1–16 with `AllocStatus`).
+    """
+    if config is None:
+        config = _sm.SlipMinConfig.closed_loop()
+    f_full = jnp.sum(cp.c_t2f * cp.t_max)
+    mu = jnp.maximum(_tire.mux(cp.tire, fz) * cp.mu_factor_x, MU_BELIEF_MIN)
+    smp = _sm.build_slipmin_problem(problem, force=jnp.asarray(d) * f_full, mu=mu, fz=fz, fy=fy)
+    smp = _sm.demand_within_reach(smp, per)
+    if exact:
+        return _sm.slipmin_exact_callback(smp, config)
+    return _sm.solve_slipmin(smp, config)

@@ -37,6 +37,7 @@ from tvsjax import kpis as _kpis
 from tvsjax import tire as _tire
 from tvsjax import validity as _validity
 from tvsjax._numerics import safe_norm
+from tvsjax.allocation.slipmin import SlipMinConfig
 from tvsjax.allocator import AllocationProblem, AllocatorConfig, AllocStatus
 from tvsjax.controller import Allocation, ControllerParams
 from tvsjax.driver import DriverParams
@@ -107,6 +108,9 @@ class SimConfig(eqx.Module):
       keeps the working set in cache at large batches; 0 (default) = one vmap over the batch.
       Per-scenario results agree with the unchunked call to float rounding (XLA vectorises
       the two shapes differently).
+    - `slipmin`: settings of slip-minimisation allocation, used where the controller's
+      `allocation_mode` is "slipmin" (`controller.slipmin_allocation`; array leaves tunable;
+      default `SlipMinConfig.closed_loop()`).
     """
 
     duration: float = eqx.field(static=True, default=10.0)
@@ -118,6 +122,7 @@ class SimConfig(eqx.Module):
     record_allocation: bool = eqx.field(static=True, default=False)
     allocator: AllocatorConfig = AllocatorConfig()
     chunk: int = eqx.field(static=True, default=0)
+    slipmin: SlipMinConfig = SlipMinConfig.closed_loop()
 
     def __check_init__(self):
         if not (self.duration > 0 and math.isfinite(self.duration)):
@@ -328,6 +333,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
             cmd.brake_pressure,
             allocation=config.allocation,
             allocator_config=config.allocator,
+            slipmin_config=config.slipmin,
         )
         hist = jnp.concatenate([cout.torque[None], carry.cmd_hist[:-1]], axis=0)
         ps_new, pout = actuate(pp, ps, cmd, hist, line, period)

@@ -81,6 +81,10 @@ Exact reference: `solve_slipmin_exact` (qpsolvers/DAQP in float64, the same QP; 
 Status bits are those of `AllocStatus` (so `simulate`'s flags read them alike) plus
 FORCE_RELAXED = 32. Bad input: μ ≤ 0, F_z < 0 or a non-finite value → INVALID_INPUT and zero
 torques inside jit; `build_slipmin_problem` raises `UserError` on concrete bad values.
+
+Why this file is long: the problem, its standard form, the interior-point solver, its
+differentiated step and the two exact references (host, and inside jit as a callback) are one
+formulation; splitting them would spread the scaling decisions over several files.
 """
 
 from __future__ import annotations
@@ -111,6 +115,7 @@ __all__ = [
     "SlipMinStatus",
     "build_slipmin_problem",
     "demand_within_reach",
+    "slipmin_exact_callback",
     "solve_slipmin",
     "solve_slipmin_exact",
     "utilisation",
@@ -168,6 +173,25 @@ class SlipMinConfig(eqx.Module):
                 raise UserError(f"SlipMinConfig.{name} must be finite and >= 0, got {v}")
         if self.iterations < 1:
             raise UserError(f"SlipMinConfig.iterations must be >= 1, got {self.iterations}")
+
+    @classmethod
+    def closed_loop(cls, **overrides) -> SlipMinConfig:
+        """The settings of slip-min as the controller's allocator (`simulate.SimConfig.slipmin`):
+        ρ_F = 10, ρ_M = 25 (yaw before force as in the defaults, same ratio 2.5).
+
+        **Decision** (measured): in the closed loop the demand is brought within reach
+        (`demand_within_reach`) but sits at PER's maximal force whenever the pedal asks for
+        more, where the utilisation price of the last newtons exceeds ρ_F = 2: on a 10 m/s
+        constant-velocity turn (60° steering, 1.5 s) slip-min with 2/5 relaxed the force and
+        the car slowed to 8.28 m/s (PER's LP: 9.56 m/s) with the driver at 96 % pedal; with
+        10/25 it held 9.56 m/s with no relaxed step and the same yaw tracking. The cost is
+        float32 accuracy where the force is still relaxed: on 400 random problems with the
+        demand within reach, worst torque gap against the exact QP 0.013 N·m (seed 5) and
+        2.0 N·m on 1 unflagged problem of 400 (seed 0), against 9e-5 / 4e-5 N·m with 2/5
+        (which relaxed the force on 340 of 400)."""
+        kw = {"force_penalty": 10.0, "yaw_penalty": 25.0}
+        kw.update(overrides)
+        return cls(**kw)
 
 
 class SlipMinProblem(eqx.Module):
@@ -555,3 +579,77 @@ def solve_slipmin_exact(problem: SlipMinProblem, config: SlipMinConfig | None = 
     if not batched:
         out = {k: v[0] for k, v in out.items()}
     return out
+
+
+def _exact_qp(H, q, G, h, E, e, lp: bool, solver: str):
+    """One scaled QP (or LP) in float64 through qpsolvers; None when the backend fails."""
+    import qpsolvers
+
+    P = np.zeros((H.size, H.size)) if lp else np.diag(H)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            x = qpsolvers.solve_qp(P, q.copy(), G.copy(), h.copy(), E.copy(), e.copy(),
+                                   solver=solver)
+        except Exception:  # a backend failure is reported as not found
+            return None
+    return x if x is not None and np.all(np.isfinite(x)) else None
+
+
+def slipmin_exact_callback(problem: SlipMinProblem, config: SlipMinConfig | None = None,
+                           solver: str = "daqp") -> SlipMinResult:
+    """The exact slip-min allocation inside jit (validation runs of the closed loop).
+
+    The standard-form data of `_qp` are formed in JAX (working precision, the same code as
+    `solve_slipmin`), the QP (`config.weight` > 0) or LP (= 0) is solved on the host in float64
+    by qpsolvers (`jax.pure_callback`, vmappable with vmap_method="broadcast_all"), and the
+    result is cast back. Not differentiable. A backend failure gives zero torques and FAILED.
+    """
+    if config is None:
+        config = SlipMinConfig()
+    prob, ok_in = _safe(problem)
+    qp = _qp(prob, config)
+    dt = qp.H.dtype
+    lp = (not isinstance(config.weight, jax.core.Tracer)
+          and not np.any(np.asarray(config.weight) != 0))
+    arrs = [jax.lax.stop_gradient(v) for v in (qp.H, qp.q, qp.G, qp.h, qp.E, qp.e)]
+    ndims = (1, 1, 2, 1, 2, 1)
+
+    def host(*xs):
+        batch = xs[0].shape[:-1]
+        n = int(np.prod(batch)) if batch else 1
+        flat = [np.broadcast_to(np.asarray(x, np.float64), batch + x.shape[len(batch):])
+                .reshape((n,) + x.shape[len(batch):]) for x in xs]
+        assert all(f.ndim == k + 1 for f, k in zip(flat, ndims, strict=True))
+        xo = np.zeros((n, 9))
+        found = np.zeros(n, dtype=bool)
+        for k in range(n):
+            x = _exact_qp(*(f[k] for f in flat), lp=lp, solver=solver)
+            if x is not None:
+                xo[k], found[k] = x, True
+        return xo.reshape(batch + (9,)).astype(dt), found.reshape(batch)
+
+    x, found = jax.pure_callback(
+        host, (jax.ShapeDtypeStruct((9,), dt), jax.ShapeDtypeStruct((), jnp.bool_)),
+        *arrs, vmap_method="broadcast_all")
+    t = jnp.clip(x[:4], qp.lb, qp.ub)
+    b = prob.base
+    good = ok_in & found
+    torque = jnp.where(good, t * TORQUE_SCALE, 0.0)
+    res_eq = qp.E[:, :4] @ t - qp.e
+    force_rel = jnp.abs(res_eq[0]) > config.relax_tol
+    yaw_rel = (jnp.abs(res_eq[1]) > config.relax_tol) & (jnp.asarray(config.yaw_penalty) > 0)
+    status = (qp.status
+              | jnp.where(force_rel, int(SlipMinStatus.FORCE_RELAXED), 0)
+              | jnp.where(yaw_rel, int(SlipMinStatus.YAW_RELAXED), 0)
+              | jnp.where(found, 0, int(SlipMinStatus.FAILED)))
+    status = jnp.where(ok_in, status, int(SlipMinStatus.INVALID_INPUT)).astype(jnp.int32)
+    force = jnp.dot(b.c_t2f, torque)
+    yaw = jnp.dot(b.a_eq, torque) + b.yaw_offset
+    util = utilisation(prob, torque, config.combined)
+    return SlipMinResult(
+        torque=torque, util_max=jnp.where(good, x[4], 0.0), util=jnp.where(good, util, 0.0),
+        force=force, yaw_acc=yaw, power=jnp.dot(b.p_coef, torque),
+        force_residual=jnp.where(good, force - prob.force, 0.0),
+        yaw_residual=jnp.where(good, yaw - (b.b_eq + b.yaw_offset), 0.0),
+        status=status, valid=good)

@@ -23,6 +23,7 @@ mass = 296.0
 mu_road = 0.6               # one value for all wheels or 4 (FL, FR, RL, RR)
 
 [controller]                # tvsjax.controller.ControllerParams (p_gain, yaw_rmax, ...)
+allocation_mode = "lp"      # "lp" (PER's LP, default) | "slipmin" (slip-minimisation)
 [driver]                    # tvsjax.driver.DriverParams (kp, ki, ...)
 
 [[scenario]]                # one table per manoeuvre (or family of manoeuvres)
@@ -40,8 +41,9 @@ car.mass = 310.0            # optional per-scenario overrides (car. / controller
 List-valued builder arguments expand into the cartesian product of all of them; each run is
 named `<name>_<key><value>...` (e.g. `cvt_speed6`, `cvt_speed9`, ...). Override values are
 values, never products (a list there is a per-wheel or per-knot vector). The static settings
-`car.n_substeps`, `car.integrator` and `controller.period` fix the compiled program, so they
-are allowed in the global `[car]` / `[controller]` sections only.
+`car.n_substeps`, `car.integrator`, `controller.period`, `controller.power_row`,
+`controller.yaw_form` and `controller.allocation_mode` fix the compiled program, so they are
+allowed in the global `[car]` / `[controller]` sections only (one setting per job).
 
 The range checks: the unit, allowed range and plausible range declared on each parameter's field
 (`tvsjax.schema`; the plausible range catches unit mistakes such as grams for kilograms and can be

@@ -47,7 +47,7 @@ SCENARIO_KEYS = ("kind", "name", "seed", "car", "controller", "driver")
 
 STATIC_KEYS = {
     "car": ("n_substeps", "integrator"),
-    "controller": ("period", "preset", "power_row", "yaw_form"),
+    "controller": ("period", "preset", "power_row", "yaw_form", "allocation_mode"),
     "driver": (),
 }
 """Static (compile-time) settings, allowed in the global sections only."""
@@ -203,7 +203,8 @@ def _base_trees(cfg_car, cfg_controller, cfg_driver, ranges=None):
     ranges = {} if ranges is None else ranges
     plant = apply_overrides(plant, "car", car, "car.", _widen(ranges, "car"))
     ctl = dict(cfg_controller)
-    static = {k: ctl.pop(k) for k in ("period", "power_row", "yaw_form") if k in ctl}
+    static = {k: ctl.pop(k) for k in ("period", "power_row", "yaw_form", "allocation_mode")
+              if k in ctl}
     cp = ControllerParams.preset(ctl.pop("preset", "per22"), **static)
     cp = apply_overrides(cp, "controller", ctl, "controller.", _widen(ranges, "controller"))
     dp = apply_overrides(DriverParams.default(), "driver", cfg_driver, "driver.",
@@ -224,9 +225,10 @@ def _static_value(section: str, name: str, v: Any) -> Any:
     if name == "period":
         return number(v, key, Rule(0.0, 0.1))
     from tvsjax.allocator import POWER_ROWS
-    from tvsjax.controller import PRESETS, YAW_FORMS
+    from tvsjax.controller import ALLOCATION_MODES, PRESETS, YAW_FORMS
 
-    choices = {"preset": tuple(PRESETS), "power_row": POWER_ROWS, "yaw_form": YAW_FORMS}[name]
+    choices = {"preset": tuple(PRESETS), "power_row": POWER_ROWS, "yaw_form": YAW_FORMS,
+               "allocation_mode": ALLOCATION_MODES}[name]
     if v not in choices:
         raise UserError(f"{key} = {v!r}: choose one of {', '.join(choices)}")
     return v

@@ -23,7 +23,7 @@ from tvsjax._errors import UserError
 from tvsjax.controller import ControllerParams
 from tvsjax.export._format import baseline_note, num, size
 from tvsjax.export.matlab import source_text
-from tvsjax.export.names import PER_NAMES, SECTION_TVSJAX_ONLY, per_values
+from tvsjax.export.names import PER_NAMES, SECTION_TVSJAX_ONLY, per_values, settings_line
 from tvsjax.export.provenance import provenance_lines
 
 C_PREFIX = "TVS_"
@@ -81,6 +81,7 @@ def to_c_header(
         out.append(" * float variant (`--float`): each value is the float32 nearest the tuned one.")
     out.append(" *")
     out += [" * " + _c_comment(line) for line in provenance_lines(provenance)]
+    out.append(" * " + _c_comment(settings_line(cp)))
     out.append(" */")
     out.append(f"#ifndef {guard}")
     out.append(f"#define {guard}")

@@ -44,7 +44,13 @@ from tvsjax._errors import UserError
 from tvsjax._io import atomic_write
 from tvsjax.controller import ControllerParams
 from tvsjax.export._format import baseline_note, num, size
-from tvsjax.export.names import BY_NAME, PER_NAMES, SECTION_TVSJAX_ONLY, per_values
+from tvsjax.export.names import (
+    BY_NAME,
+    PER_NAMES,
+    SECTION_TVSJAX_ONLY,
+    per_values,
+    settings_line,
+)
 from tvsjax.export.provenance import provenance_lines
 
 Value = float | list[float]
@@ -100,6 +106,7 @@ def to_matlab(
         out.append("% Plain doubles (no Simulink.Parameter objects): `tvsjax export --plain`.")
     out.append("%")
     out += ["% " + line for line in provenance_lines(provenance)]
+    out.append("% " + settings_line(cp))
     section = None
     for e in PER_NAMES:
         if e.section != section:

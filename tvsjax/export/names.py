@@ -25,6 +25,11 @@ from tvsjax.controller import ControllerParams
 PERIOD = "period"
 """Name of the static controller period in `ControllerParams` (PER's `t`)."""
 
+SETTINGS = ("allocation_mode", "power_row", "yaw_form")
+"""The static string settings of `ControllerParams` that an export carries beside the values
+(PER's startup.m has no names for them: PER's controller is `allocation_mode = "lp"`,
+`power_row = "per22"`, `yaw_form = "table"`)."""
+
 VARIABLE_LENGTH = {"yaw_v": "yaw_rmax", "tire.c_fz": "tire.c_val"}
 """Spline arrays whose length a re-fit may change (knots: values; they come in pairs)."""
 
@@ -245,6 +250,36 @@ def controller_table(cp: ControllerParams) -> dict[str, float | list[float]]:
         out[n] = plain(_params.get(cp, n))
     out[PERIOD] = float(cp.period)
     return out
+
+
+def controller_settings(cp: ControllerParams) -> dict[str, str]:
+    """`{setting: value}` of the static string settings `SETTINGS` of `cp`."""
+    return {k: getattr(cp, k) for k in SETTINGS}
+
+
+def with_settings(cp: ControllerParams, settings: Mapping[str, Any], *,
+                  source: str) -> ControllerParams:
+    """`cp` with the static settings of `settings` (`SETTINGS` keys; other keys such as
+    `period` are ignored here). A bad value raises `UserError` naming it and the choices."""
+    from tvsjax.allocator import POWER_ROWS
+    from tvsjax.controller import ALLOCATION_MODES, YAW_FORMS
+
+    choices = {"allocation_mode": ALLOCATION_MODES, "power_row": POWER_ROWS,
+               "yaw_form": YAW_FORMS}
+    kw = {}
+    for k in SETTINGS:
+        if k in settings:
+            v = settings[k]
+            if v not in choices[k]:
+                raise UserError(f"{source}: {k} = {v!r}: choose one of {', '.join(choices[k])}")
+            kw[k] = v
+    return dataclasses.replace(cp, **kw) if kw else cp
+
+
+def settings_line(cp: ControllerParams) -> str:
+    """One comment line naming the static settings (MATLAB and C exports)."""
+    return "controller settings (static, no startup.m names): " + ", ".join(
+        f"{k} = {v}" for k, v in controller_settings(cp).items())
 
 
 def plain(x: Any) -> float | list[float]:

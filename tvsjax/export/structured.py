@@ -20,8 +20,10 @@ from tvsjax.export.names import (
     SECTION_TVSJAX_ONLY,
     controller_from_per,
     controller_from_result,
+    controller_settings,
     controller_table,
     per_values,
+    with_settings,
 )
 
 EXPORT_FORMAT = "tvsjax-controller-export"
@@ -33,9 +35,10 @@ def export_document(
 ) -> dict[str, Any]:
     """The structured export (JSON/TOML): format, version, provenance, and the same values
     twice: `parameters` under PER's names (startup.m shapes) and `controller` under tvsjax's
-    dotted `ControllerParams` names (the result.json form, plus `period`). `meta` gives per PER
-    name its size, unit, description and tvsjax field(s); `baseline_controller` (if given) the
-    values tuning started from."""
+    dotted `ControllerParams` names (the result.json form, plus `period`); `settings` the
+    static string settings (`names.SETTINGS`: allocation_mode, power_row, yaw_form). `meta`
+    gives per PER name its size, unit, description and tvsjax field(s);
+    `baseline_controller` (if given) the values tuning started from."""
     vals = per_values(cp)
     doc: dict[str, Any] = {
         "format": EXPORT_FORMAT,
@@ -43,6 +46,7 @@ def export_document(
         "provenance": dict(provenance),
         "parameters": vals,
         "controller": controller_table(cp),
+        "settings": controller_settings(cp),
         "meta": {
             e.name: {
                 "size": size(vals[e.name]),
@@ -101,4 +105,7 @@ def controller_from_export(doc: Mapping[str, Any], *, source: str = "export") ->
     diff = [k for k in a if a[k] != b[k]]
     if diff:
         raise UserError(f"{source}: 'parameters' and 'controller' disagree on {diff}")
-    return cp
+    settings = doc.get("settings", {})
+    if not isinstance(settings, Mapping):
+        raise UserError(f"{source}: 'settings' must be a table of static controller settings")
+    return with_settings(cp, settings, source=f"{source}: settings")

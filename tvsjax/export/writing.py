@@ -18,7 +18,7 @@ from tvsjax._io import write_text
 from tvsjax.controller import ControllerParams
 from tvsjax.export.c_header import to_c_header
 from tvsjax.export.matlab import to_matlab, write_mat
-from tvsjax.export.names import controller_from_result
+from tvsjax.export.names import controller_from_result, with_settings
 from tvsjax.export.provenance import load_result, provenance_from_result
 from tvsjax.export.structured import to_json, to_toml
 
@@ -109,6 +109,9 @@ def export_run(
             "; not exported (drop --strict to export it anyway)"
         )
     cp = controller_from_result(result, "controller")
+    static = result.get("controller_static")
+    if isinstance(static, Mapping):  # the tuned controller's static settings (tuning/report)
+        cp = with_settings(cp, static, source="result.json: controller_static")
     baseline = None
     if isinstance(result.get("baseline_controller"), Mapping):
         baseline = controller_from_result(result, "baseline_controller")
