@@ -4,6 +4,7 @@ allocation parity, and a tuning hook for the SRC gains.
     python3 experiments/seed002_traction_compare.py --out runs/seed002_compare [--smoke]
     python3 experiments/seed002_traction_compare.py --parity 2000 --out runs/seed002_parity
     python3 experiments/seed002_traction_compare.py --tune 6 --out runs/seed002_tune
+    python3 experiments/seed002_traction_compare.py --grad-check --out runs/seed002_grad
 
 **Comparison** (`tvsjax.traction.loop`: driver → PER controller → traction cap → allocation →
 plant, one compiled, vmapped call for every scenario × variant). Scenarios, full pedal for
@@ -21,7 +22,19 @@ plant, one compiled, vmapped call for every scenario × variant). Scenarios, ful
 
 Variants: PER's T_SL limit alone (`none`), SRC, SMC, MFC, MTTE (drive-torque caps into PER's
 allocation) and slip-minimisation allocation (`slipmin`), each with PER's yaw controller
-(LP with the yaw row) and without (equal split / slip-min with free yaw).
+(LP with the yaw row) and without (equal split / slip-min with free yaw). Slip-min in the
+traction loop uses the closed-loop penalties `SlipMinConfig.closed_loop()` (ρ_F 10, ρ_M 25).
+
+**Main closed loop** (`tvsjax.simulate`, the controller's own allocator mode,
+`ControllerParams.allocation_mode`): the same scenarios with PER's controller as it is
+(`main_lp`), with slip-min allocation (`main_slipmin`: same yaw target, bounds and power
+limits, `SimConfig.slipmin` = `SlipMinConfig.closed_loop()`) and with slip-min and the yaw
+equality freed (`main_slipmin_noyaw`: yaw penalty 0, PER's yaw PI still runs but its target
+is not enforced). Differences to the traction loop: the μ step is a road patch
+(`surface.Surface.mu_step`, friction × 0.45, stiffness kept, as the loop's friction leaf) at
+the ground X that the loop's `none` car reaches at 1.5 s, and the slip ratio of the KPIs is
+recovered from the plant's SAE slip κ (λ = κ·den/max(V_w, V, ε) with V = v_x − r·y_i,
+den = smooth_abs(V, 0.5), steer angles neglected as in the loop's KPI).
 
 KPIs: distance [m] and speed [m/s] at the end; peak slip and RMS of (λ − 0.1) [-] over the
 four wheels (λ of seed eq 2.1 from the plant's true wheel and hub speeds, ε = 0.1 m/s), torque
@@ -33,17 +46,20 @@ battery energy [kJ], peak and RMS plant tire utilisation |F|/(μF_z) [-].
 with random demanded force, μ and loads; `solve_slipmin` (float32) against the same QP solved
 exactly with qpsolvers/DAQP (float64), and the regularised z against the exact LP optimum.
 
-**Tuning** (`--tune STEPS`): optax Adam on log(k_p), log(k_i) of SRC (with PER's yaw
-controller) on the `low_mu` launch, objective −distance after 1.5 s; gradients through the
-closed loop, checked against central finite differences at the start; the tuned gains are
-re-simulated (validation). **Status: not validated.** `--tune 1 --smoke` (0.45 s launch)
-gave AD (−6.9e3, −1.1e3) against FD (−2.19, 0.18) per unit log-gain: the gradient through
-the spinning-wheel launch does not match, so no tuned gains are claimed.
+**Tuning** (`--tune STEPS`): `tvsjax.traction.tune.tune_src`, optax Adam on ln k_p, ln k_i
+of SRC (with PER's yaw controller) on a 3 m/s launch at μ × 0.5, objective −distance after
+0.6 s, validated on μ × 0.4 with PER's LP solved exactly (fresh runs).
+
+**Gradient check** (`--grad-check`, float64): AD against central differences from rest and
+from 3 m/s. From rest the objective is rough at the FD scale (the earlier AD −6.9e3 vs FD
+−2.19 at h = 0.02): FD converges to AD only as h → 1e-8; from 3 m/s they agree for every h
+(see `tvsjax.traction.tune`).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -52,13 +68,16 @@ from pathlib import Path
 os.environ.setdefault("MPLBACKEND", "Agg")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tvsjax import manoeuvres as M  # noqa: E402
+from tvsjax import simulate as S  # noqa: E402
 from tvsjax._io import save_figure, write_json  # noqa: E402
+from tvsjax._numerics import smooth_abs  # noqa: E402
+from tvsjax.allocation.slipmin import SlipMinConfig  # noqa: E402
+from tvsjax.surface import Surface  # noqa: E402
 from tvsjax.traction import MODES, TractionMode  # noqa: E402
 from tvsjax.traction.loop import LoopScenario, run_batch, variant  # noqa: E402
 
@@ -130,6 +149,68 @@ def kpis(tr, i: int) -> dict:
     }, lam
 
 
+def kpis_main(tr, i: int) -> dict:
+    """The same KPIs from run i of a batched `simulate` trace (module docstring)."""
+    g = lambda a: np.asarray(a[i], dtype=np.float64)
+    v = g(tr.vx)[:, None] - g(tr.r)[:, None] * Y_WHEEL[None, :]
+    den = np.asarray(smooth_abs(v, 0.5), dtype=np.float64)
+    dv = g(tr.slip) * den  # V_w − V
+    vw = v + dv
+    lam = dv / np.maximum(np.maximum(vw, v), EPS)
+    tq = g(tr.torque)
+    drive = g(tr.pedal) > 0
+    dl = lam[drive] - SLIP_TARGET if drive.any() else lam - SLIP_TARGET
+    return {
+        "distance_m": float(g(tr.distance)[-1]),
+        "speed_m_s": float(g(tr.vx)[-1]),
+        "slip_peak": float(np.max(lam)),
+        "slip_rms_vs_target": float(np.sqrt(np.mean(dl ** 2))),
+        "torque_chatter_Nm": float(np.mean(np.abs(np.diff(tq, axis=0)))),
+        "yaw_rate_peak_rad_s": float(np.max(np.abs(g(tr.r)))),
+        "heading_peak_deg": float(np.degrees(np.max(np.abs(g(tr.psi))))),
+        "final_abs_y_m": float(abs(g(tr.y)[-1])),
+        "energy_kJ": float(g(tr.energy)[-1] / 1e3),
+        "util_peak": float(np.max(g(tr.utilisation))),
+        "util_rms": float(np.sqrt(np.mean(g(tr.utilisation) ** 2))),
+        "nonfinite": bool(not np.all(np.isfinite(tq))),
+    }
+
+
+MAIN_VARIANTS = {
+    "main_lp": ("lp", SlipMinConfig.closed_loop()),
+    "main_slipmin": ("slipmin", SlipMinConfig.closed_loop()),
+    "main_slipmin_noyaw": ("slipmin", SlipMinConfig.closed_loop(yaw_penalty=0.0)),
+}
+"""Main-loop variants: (ControllerParams.allocation_mode, SimConfig.slipmin)."""
+
+
+def main_loop(scs: dict, duration: float, x_step: float, names=None) -> tuple[dict, float]:
+    """The scenarios through `simulate` with the controller's allocator modes: {scenario:
+    {variant: KPIs}} and the seconds taken (incl. compiles; one per variant)."""
+    names = list(MAIN_VARIANTS) if names is None else names
+    base = []
+    for sn, (man, tstep, mu_after) in scs.items():
+        sc = S.Scenario.default(man)
+        if tstep < 1e8:
+            surf = Surface.mu_step((1.0, 1.0), (float(np.mean(mu_after)), 1.0), x_step)
+            sc = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, surface=surf))
+        base.append((sn, sc))
+    table: dict = {}
+    t0 = time.perf_counter()
+    for vn in names:
+        mode, smc = MAIN_VARIANTS[vn]
+        batch = S.stack_scenarios([dataclasses.replace(
+            sc, controller=dataclasses.replace(sc.controller, allocation_mode=mode))
+            for _, sc in base])
+        res = S.simulate_batch(batch, S.SimConfig(duration=duration, slipmin=smc))
+        jax.block_until_ready(res)
+        for i, (sn, _) in enumerate(base):
+            k = kpis_main(res.trace, i)
+            k["status"] = int(res.status[i])
+            table.setdefault(sn, {})[vn] = k
+    return table, time.perf_counter() - t0
+
+
 def compare(out_dir: Path, duration: float, smoke: bool) -> dict:
     scs = scenarios(duration)
     vs = variants()
@@ -143,7 +224,7 @@ def compare(out_dir: Path, duration: float, smoke: bool) -> dict:
             keys.append((sn, vn))
     batch = jax.tree.map(lambda *x: jnp.stack(x), *runs)
     t0 = time.perf_counter()
-    tr = run_batch(batch, duration)
+    tr = run_batch(batch, duration, SlipMinConfig.closed_loop())
     jax.block_until_ready(tr)
     secs = time.perf_counter() - t0
     table = {}
@@ -152,8 +233,18 @@ def compare(out_dir: Path, duration: float, smoke: bool) -> dict:
         k, lam = kpis(tr, i)
         table.setdefault(sn, {})[vn] = k
         lams[(sn, vn)] = lam
+    # the μ step of the main loop: where the loop's `none` car is at 1.5 s
+    x_step = 5.0
+    if ("mu_step", "none") in keys:
+        i = keys.index(("mu_step", "none"))
+        x_step = float(np.interp(1.5, np.asarray(tr.t[i]), np.asarray(tr.x[i])))
+    main, secs_main = main_loop(scs, duration, x_step,
+                                names=["main_lp", "main_slipmin"] if smoke else None)
+    for sn, rows in main.items():
+        table[sn].update(rows)
     _figures(out_dir, tr, keys, lams, table, duration)
-    return {"seconds_incl_compile": secs, "runs": len(keys), "duration_s": duration,
+    return {"seconds_incl_compile": secs, "seconds_main_loop_incl_compile": secs_main,
+            "runs": len(keys), "duration_s": duration, "mu_step_x_main_m": x_step,
             "table": table}
 
 
@@ -162,6 +253,7 @@ def _figures(out_dir, tr, keys, lams, table, duration):
 
     names = sorted({s for s, _ in keys}, key=[s for s, _ in keys].index)
     vnames = sorted({v for _, v in keys}, key=[v for _, v in keys].index)
+    all_v = list(table[names[0]])
     for what in ("slip", "torque"):
         yaws = [y for y in (True, False) if any(v.endswith("_noyaw") != y for v in vnames)]
         fig = Figure(figsize=(6.5 * len(yaws), 3.2 * len(names)))
@@ -192,8 +284,8 @@ def _figures(out_dir, tr, keys, lams, table, duration):
     fig = Figure(figsize=(14, 2.6 * len(kp)))
     for r, k in enumerate(kp):
         ax = fig.add_subplot(len(kp), 1, r + 1)
-        w = 0.8 / len(vnames)
-        for j, v in enumerate(vnames):
+        w = 0.8 / len(all_v)
+        for j, v in enumerate(all_v):
             ax.bar(np.arange(len(names)) + j * w, [table[s][v][k] for s in names], w,
                    label=v)
         ax.set_xticks(np.arange(len(names)) + 0.4 - w / 2, names)
@@ -258,51 +350,45 @@ def parity(n: int, seed: int = 0) -> dict:
     return out
 
 
-def tune(steps: int, duration: float = 1.5, lr: float = 0.15) -> dict:
-    """Adam on log SRC gains, low-μ launch (module docstring)."""
-    import optax
+def tune(steps: int, smoke: bool = False) -> dict:
+    """The tuning hook `tvsjax.traction.tune.tune_src` (module docstring): Adam on ln k_p,
+    ln k_i of SRC on a 3 m/s low-μ (0.5) launch, validated on μ = 0.4 with the exact LP."""
+    from tvsjax.traction.tune import SRCLaunch, tune_src
 
-    man = M.make(duration=duration, v0=0.0, pedal=((0.0,), (1.0,), (1.0,)), mu_road=0.5)
-    sc0 = LoopScenario.default(man, variant(TractionMode.SRC, False, True))
-    batch0 = jax.tree.map(lambda x: x[None], sc0)
+    launch = SRCLaunch(v0=3.0, duration=0.3 if smoke else 0.6, mu=(0.5,))
+    r = tune_src(launch, heldout_mu=(0.4,), steps=steps)
+    return {"objective": "-mean distance [m] after the launch, full pedal, SRC with PER yaw",
+            "launch": dataclasses.asdict(launch), "heldout_mu": [0.4],
+            "gains0": r.gains0, "gains": r.gains, "history": r.history,
+            "train_before": r.train_before, "train_after": r.train_after,
+            "heldout_exact_before": r.heldout_before, "heldout_exact_after": r.heldout_after,
+            "improved": r.improved}
 
-    def with_gains(theta):
-        g = jnp.exp(theta)
-        return eqx.tree_at(lambda s: (s.traction.src.k_p, s.traction.src.k_i), batch0,
-                           (g[0][None], g[1][None]))
 
-    def loss(theta):
-        tr = run_batch(with_gains(theta), duration)
-        return -tr.distance[0, -1]
+def grad_check(duration: float = 0.45) -> dict:
+    """AD against central differences of the SRC launch objective in float64, from rest and
+    from 3 m/s: the gradient, FD at h = 1e-1 … 1e-8 (per unit ln gain) and the spread of
+    J over ±1e-4 in ln k_p (21 points), which shows whether J is smooth at the FD scale."""
+    from tvsjax.traction.tune import SRCLaunch, launch_batch, objective, src_theta
 
-    vg = jax.jit(jax.value_and_grad(loss))
-    theta = jnp.log(jnp.asarray([float(sc0.traction.src.k_p), float(sc0.traction.src.k_i)]))
-    f0, g0 = vg(theta)
-    h = 0.02
-    fd = [float((loss(theta + h * e) - loss(theta - h * e)) / (2 * h)) for e in jnp.eye(2)]
-    opt = optax.adam(lr)
-    state = opt.init(theta)
-    hist = [{"k_p": float(jnp.exp(theta[0])), "k_i": float(jnp.exp(theta[1])),
-             "distance_m": -float(f0)}]
-    best = (float(f0), theta)
-    for _ in range(steps):
-        f, g = vg(theta)
-        if float(f) < best[0]:
-            best = (float(f), theta)
-        upd, state = opt.update(g, state)
-        theta = optax.apply_updates(theta, upd)
-        hist.append({"k_p": float(jnp.exp(theta[0])), "k_i": float(jnp.exp(theta[1])),
-                     "distance_m": -float(f)})
-    f_last = float(loss(theta))
-    if f_last < best[0]:
-        best = (f_last, theta)
-    # validation: the tuned gains re-simulated in a fresh call
-    val = -float(loss(best[1]))
-    return {"objective": f"-distance after {duration:.1f} s, low-mu launch, SRC with PER yaw",
-            "grad_at_start": [float(x) for x in g0], "fd_at_start": fd,
-            "history": hist, "tuned": {"k_p": float(jnp.exp(best[1][0])),
-                                       "k_i": float(jnp.exp(best[1][1]))},
-            "distance_start_m": -float(f0), "distance_tuned_validated_m": val}
+    out = {}
+    with jax.enable_x64(True):
+        f = jax.jit(lambda th, b: objective(th, b, duration))
+        vg = jax.jit(jax.value_and_grad(lambda th, b: objective(th, b, duration)))
+        grid = jax.jit(jax.vmap(lambda d, th, b: objective(th.at[0].add(d), b, duration),
+                                in_axes=(0, None, None)))
+        for v0 in (0.0, 3.0):
+            b = launch_batch(SRCLaunch(v0=v0, duration=duration, mu=(0.5,)))
+            th = src_theta(b)
+            j, g = vg(th, b)
+            fd = {}
+            for h in (1e-1, 1e-2, 1e-3, 1e-4, 1e-6, 1e-8):
+                fd[f"{h:g}"] = [float((f(th + h * e, b) - f(th - h * e, b)) / (2 * h))
+                                for e in jnp.eye(2)]
+            js = np.asarray(grid(jnp.linspace(-1e-4, 1e-4, 21), th, b)) - float(j)
+            out[f"v0={v0:g}"] = {"J": float(j), "ad": [float(x) for x in g], "fd": fd,
+                                 "grid_spread_m": float(js.max() - js.min())}
+    return out
 
 
 def main(argv=None) -> int:
@@ -311,7 +397,9 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="2 scenarios x 3 variants, 0.45 s")
     ap.add_argument("--duration", type=float, default=3.0)
     ap.add_argument("--parity", type=int, default=0, help="run the parity check on N problems")
-    ap.add_argument("--tune", type=int, default=-1, help="run the SRC tuning demo (steps)")
+    ap.add_argument("--tune", type=int, default=-1, help="run the SRC tuning hook (steps)")
+    ap.add_argument("--grad-check", action="store_true",
+                    help="AD vs finite differences of the SRC launch objective (float64)")
     a = ap.parse_args(argv)
     out_dir = Path(a.out)
     if a.parity > 0:
@@ -326,12 +414,23 @@ def main(argv=None) -> int:
                   f"{r['worst_z_excess_vs_exact_lp']:.3g}, failed {r['failed_flags']}")
         print(f"wrote {out_dir}")
         return 0
+    if a.grad_check:
+        res = grad_check()
+        write_json(out_dir / "grad_check.json", res)
+        for k, r in res.items():
+            print(f"{k}: J {r['J']:.6f} AD {r['ad']} spread over ±1e-4: "
+                  f"{r['grid_spread_m']:.3g} m")
+            for h, v in r["fd"].items():
+                print(f"   FD h={h}: {v}")
+        print(f"wrote {out_dir}")
+        return 0
     if a.tune >= 0:
-        res = tune(a.tune, duration=0.45 if a.smoke else 1.5)
+        res = tune(a.tune, a.smoke)
         write_json(out_dir / "tune.json", res)
-        print(f"grad {res['grad_at_start']} fd {res['fd_at_start']}; distance "
-              f"{res['distance_start_m']:.3f} -> {res['distance_tuned_validated_m']:.3f} m "
-              f"with {res['tuned']}")
+        print(f"{res['gains0']} -> {res['gains']}; train J {res['train_before']:.4f} -> "
+              f"{res['train_after']:.4f}; held-out (exact LP) J "
+              f"{res['heldout_exact_before']:.4f} -> {res['heldout_exact_after']:.4f} "
+              f"(improved: {res['improved']})")
         print(f"wrote {out_dir}")
         return 0
     duration = 0.45 if a.smoke else a.duration
@@ -340,10 +439,10 @@ def main(argv=None) -> int:
     write_json(out_dir / "compare.json", res)
     cols = ("distance_m", "speed_m_s", "slip_peak", "slip_rms_vs_target", "torque_chatter_Nm",
             "yaw_rate_peak_rad_s", "heading_peak_deg", "energy_kJ", "util_peak")
-    print("scenario  variant        " + " ".join(f"{c[:12]:>12}" for c in cols))
+    print("scenario    variant            " + " ".join(f"{c[:12]:>12}" for c in cols))
     for sn, rows in res["table"].items():
         for vn, k in rows.items():
-            print(f"{sn:9} {vn:14} " + " ".join(f"{k[c]:12.3f}" for c in cols))
+            print(f"{sn:11} {vn:18} " + " ".join(f"{k[c]:12.3f}" for c in cols))
     print(f"wrote {out_dir} ({res['seconds_incl_compile']:.0f} s)")
     return 0
 

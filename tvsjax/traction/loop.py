@@ -140,11 +140,13 @@ def _equal(cp: ControllerParams, d, lb, ub, omega_m):
 
 def run_loop(sc: LoopScenario, duration: float,
              slipmin_config: _sm.SlipMinConfig | None = None,
-             include_slipmin: bool = True) -> LoopTrace:
+             include_slipmin: bool = True, exact: bool = False) -> LoopTrace:
     """Simulate ONE scenario for `duration` s (static); returns the per-period trace.
 
     `include_slipmin=False` (static) leaves the slip-min solve out of the program (smaller
-    compile); `variant.slipmin` is then ignored (PER's allocation is applied)."""
+    compile); `variant.slipmin` is then ignored (PER's allocation is applied). `exact=True`
+    (static): PER's LP is solved exactly on the host (`allocator.exact_callback`, float64,
+    not differentiable; validation runs)."""
     if slipmin_config is None:
         slipmin_config = _sm.SlipMinConfig()
     cp, man, tp, var = sc.controller, sc.manoeuvre, sc.traction, sc.variant
@@ -179,7 +181,7 @@ def run_loop(sc: LoopScenario, duration: float,
         omega_m = cp.gear * ps.omega
         d = cmd.pedal
         # PER: LP with yaw, or equal split without
-        res_lp = _alloc.solve(prob)
+        res_lp = _alloc.exact_callback(prob) if exact else _alloc.solve(prob)
         t_lp = res_lp.torque
         t_eq = _equal(cp, d, lb, ub, omega_m)
         t_per = var.yaw * t_lp + (1.0 - var.yaw) * t_eq
@@ -219,12 +221,12 @@ def run_loop(sc: LoopScenario, duration: float,
 
 def run_batch(scenarios: LoopScenario, duration: float,
               slipmin_config: _sm.SlipMinConfig | None = None,
-              include_slipmin: bool = True) -> LoopTrace:
+              include_slipmin: bool = True, exact: bool = False) -> LoopTrace:
     """vmap of `run_loop` over a leading scenario axis, jitted."""
-    return _run_batch(scenarios, duration, slipmin_config, include_slipmin)
+    return _run_batch(scenarios, duration, slipmin_config, include_slipmin, exact)
 
 
 @eqx.filter_jit
-def _run_batch(scenarios, duration, slipmin_config, include_slipmin):
-    return jax.vmap(lambda s: run_loop(s, duration, slipmin_config, include_slipmin))(
+def _run_batch(scenarios, duration, slipmin_config, include_slipmin, exact):
+    return jax.vmap(lambda s: run_loop(s, duration, slipmin_config, include_slipmin, exact))(
         scenarios)
