@@ -19,15 +19,16 @@ J spreads over 0.195 m within ±1e-4 in ln k_p (21 points), and central differen
 derivative at that point, so there is no wrong derivative (no stop_gradient or missing
 double-where in the path); but the same point run through `vmap` (equal up to rounding)
 gives AD (−6703.9, −1070.3): the launch trajectory sits on switches whose side is decided
-by rounding. They are the spin-up: the wheels spin at plant slip 3.5 below the plant's slip
-regularisation speed (0.5 m/s), SRC's cap sits on its clip at 0 for six periods, the left and
-right wheels tie exactly in the speed estimator's min and the motors cross PER's regen
-threshold ω_regen_min. The earlier "AD −6.9e3 vs FD −2.19" (float32, h = 0.02) was this: a
+by rounding. They are in the spin-up (observed: the wheels spin at plant slip 3.5 below the
+plant's slip regularisation speed of 0.5 m/s and SRC's cap sits on its clip at 0 for six
+periods; candidates not isolated one by one: those clips, the exact left/right tie in the
+speed estimator's min on a symmetric launch, the motors crossing PER's regen threshold
+ω_regen_min). The earlier "AD −6.9e3 vs FD −2.19" (float32, h = 0.02) was this: a
 secant over a rough function, not a bug. From 3 m/s (motor speed above ω_regen_min, wheel
 speed above 0.5 m/s, no clip at 0) J is smooth (spread 1.75e-6 m over ±1e-4, the linear
 part alone) and AD (−0.00872702480, −0.01708861088) matches FD at h = 1e-4
 (−0.00872702490, −0.01708861088) to 1e-8 relative (and at every h from 1e-2 to 1e-6 to
-better than 1e-4), so the hook tunes rolling launches (`tests/test_traction_tune.py`).
+2e-4 relative or better), so the hook tunes rolling launches (`tests/test_traction_tune.py`).
 """
 
 from __future__ import annotations
