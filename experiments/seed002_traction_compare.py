@@ -150,7 +150,8 @@ def kpis(tr, i: int) -> dict:
 
 
 def kpis_main(tr, i: int) -> dict:
-    """The same KPIs from run i of a batched `simulate` trace (module docstring)."""
+    """The same KPIs from run i of a batched `simulate` trace (module docstring), plus the
+    peak body sideslip |β| [deg] (simulate flags SPUN_OUT beyond 0.5 rad = 28.6°)."""
     g = lambda a: np.asarray(a[i], dtype=np.float64)
     v = g(tr.vx)[:, None] - g(tr.r)[:, None] * Y_WHEEL[None, :]
     den = np.asarray(smooth_abs(v, 0.5), dtype=np.float64)
@@ -173,6 +174,8 @@ def kpis_main(tr, i: int) -> dict:
         "util_peak": float(np.max(g(tr.utilisation))),
         "util_rms": float(np.sqrt(np.mean(g(tr.utilisation) ** 2))),
         "nonfinite": bool(not np.all(np.isfinite(tq))),
+        "beta_peak_deg": float(np.degrees(np.max(np.abs(np.arctan2(
+            g(tr.vy), np.maximum(np.abs(g(tr.vx)), 0.5)))))),
     }
 
 
@@ -207,6 +210,8 @@ def main_loop(scs: dict, duration: float, x_step: float, names=None) -> tuple[di
         for i, (sn, _) in enumerate(base):
             k = kpis_main(res.trace, i)
             k["status"] = int(res.status[i])
+            k["spun_out"] = bool(int(res.status[i]) & int(S.Status.SPUN_OUT))
+            k["path_error_m"] = float(res.kpis["path_error"][i])
             table.setdefault(sn, {})[vn] = k
     return table, time.perf_counter() - t0
 
