@@ -97,6 +97,35 @@ def test_exact_callback_matches_the_host_solver():
     np.testing.assert_allclose(np.asarray(cb.torque), ref["torque"], atol=1e-4)
 
 
+def test_force_range_is_the_lp_optimum():
+    """`slipmin.force_range` (closed form) against scipy's LP: max/min Σ C T over the box and
+    the power interval, on random TVS_SPEC 7 problems (consistent bounds, feasible power).
+    Tolerance 1e-3 relative: float32 data and the closed form's float32 arithmetic."""
+    from scipy.optimize import linprog
+
+    inp, _ = random_inputs(60, 8)
+    base = jax.vmap(lambda kw: al.build_problem(**kw))(
+        {k: jnp.asarray(v, jnp.float32) for k, v in inp.items()})
+    rng_ = np.asarray(jax.jit(jax.vmap(sm.force_range))(base))
+    checked = 0
+    for k in range(60):
+        b = jax.tree.map(lambda x, k=k: np.asarray(x[k], np.float64), base)
+        if np.any(b.lb > b.ub):
+            continue
+        bounds = list(zip(b.lb, b.ub, strict=True))
+        A = np.stack([b.p_coef, -b.p_coef])
+        h = np.asarray([b.p_hi, -b.p_lo])
+        hi = linprog(-b.c_t2f, A_ub=A, b_ub=h, bounds=bounds)
+        lo = linprog(b.c_t2f, A_ub=A, b_ub=h, bounds=bounds)
+        if not (hi.success and lo.success):
+            continue
+        scale = float(np.sum(np.abs(b.c_t2f) * np.maximum(np.abs(b.lb), np.abs(b.ub))))
+        assert abs(rng_[k, 1] + hi.fun) <= 1e-3 * scale
+        assert abs(rng_[k, 0] - lo.fun) <= 1e-3 * scale
+        checked += 1
+    assert checked >= 20
+
+
 STEP = '[[scenario]]\nkind = "step_steer"\nspeed = 10.0\nduration = 2.0\n'
 
 

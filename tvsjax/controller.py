@@ -600,7 +600,8 @@ def slipmin_allocation(
       PER's reachable yaw target (`per` = the LP's result of this step), so slip-min delivers
       what PER would where the demand exceeds it, and less utilisation where it does not;
     - yaw: PER's yaw target (`per.yaw_target`), an elastic equality with penalty
-      `config.yaw_penalty` (0 frees the yaw moment: no yaw controller);
+      `config.yaw_penalty` (0 frees the yaw moment: no yaw controller; the force demand is
+      then clipped to the largest force over bounds and power alone, `slipmin.force_range`);
     - utilisation against the controller's beliefs: capacity μ̂_i F̂_z,i with
       μ̂_i = μ_x(F̂_z,i)·`mu_factor_x` (the friction it believes, floored at `MU_BELIEF_MIN`),
       F̂_z = `fz` (`estimated_loads`) and F̂_y = `fy` (its lateral estimate, combined variant).
@@ -614,7 +615,7 @@ def slipmin_allocation(
     f_full = jnp.sum(cp.c_t2f * cp.t_max)
     mu = jnp.maximum(_tire.mux(cp.tire, fz) * cp.mu_factor_x, MU_BELIEF_MIN)
     smp = _sm.build_slipmin_problem(problem, force=jnp.asarray(d) * f_full, mu=mu, fz=fz, fy=fy)
-    smp = _sm.demand_within_reach(smp, per)
+    smp = _sm.demand_within_reach(smp, per, free_yaw=jnp.asarray(config.yaw_penalty) <= 0)
     if exact:
         return _sm.slipmin_exact_callback(smp, config)
     return _sm.solve_slipmin(smp, config)

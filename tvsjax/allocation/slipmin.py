@@ -107,6 +107,7 @@ from tvsjax.allocation.problem import (
     AllocationProblem,
     AllocationResult,
 )
+from tvsjax.allocation.solver import yaw_range
 
 __all__ = [
     "SlipMinConfig",
@@ -115,6 +116,7 @@ __all__ = [
     "SlipMinStatus",
     "build_slipmin_problem",
     "demand_within_reach",
+    "force_range",
     "slipmin_exact_callback",
     "solve_slipmin",
     "solve_slipmin_exact",
@@ -265,8 +267,17 @@ def build_slipmin_problem(
     return SlipMinProblem(base=base, force=force, cap=cap, fy=fy, valid_input=ok)
 
 
+def force_range(base: AllocationProblem) -> Array:
+    """[F_min, F_max] (2,) N: the longitudinal force Σ C_T2F,i T_i reachable over the bounds
+    and the power row alone (no yaw equality), exact and closed form: `allocator.yaw_range`
+    (a continuous knapsack solved by its dual) with the force row in place of the yaw row."""
+    q = eqx.tree_at(lambda p: (p.a_eq, p.yaw_offset), base,
+                    (base.c_t2f, jnp.zeros_like(base.yaw_offset)))
+    return yaw_range(q)
+
+
 def demand_within_reach(problem: SlipMinProblem, per: AllocationResult,
-                        margin: float = 2e-3) -> SlipMinProblem:
+                        margin: float = 2e-3, free_yaw: ArrayLike = False) -> SlipMinProblem:
     """PER's lexicographic order (TVS_SPEC 7) before slip minimisation: the yaw target is
     replaced by the one PER's allocator reached for (`per.yaw_target`, level 2: the reachable
     value closest to u), and the demanded force is clipped to PER's maximal force at that yaw
@@ -278,9 +289,17 @@ def demand_within_reach(problem: SlipMinProblem, per: AllocationResult,
     unbounded price in peak utilisation: measured 1267 N instead of 1411 N in
     `tests/test_slipmin.py`; ρ_F = 20 meets it, but larger penalties cost float32 accuracy on
     relaxed problems, see the module docstring).
+
+    `free_yaw` (bool, may be traced): the variant without a yaw controller (yaw penalty 0);
+    the force demand is then clipped to the largest force over the bounds and power alone
+    (`force_range`), not to PER's at its yaw target, which would keep PER's yaw priority in
+    the force budget.
     """
     b = problem.base
     f_max = per.force * (1.0 - margin)
+    f_rng = force_range(b)
+    f_free = jnp.where(b.direction > 0, f_rng[1], f_rng[0]) * (1.0 - margin)
+    f_max = jnp.where(jnp.asarray(free_yaw), f_free, f_max)
     force = jnp.where(b.direction > 0, jnp.minimum(problem.force, f_max),
                       jnp.maximum(problem.force, f_max))
     base = eqx.tree_at(lambda q: q.b_eq, b, per.yaw_target - b.yaw_offset)

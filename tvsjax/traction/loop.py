@@ -191,7 +191,7 @@ def run_loop(sc: LoopScenario, duration: float,
             mu_b = _tire.mux(cp.tire, cout.fz_est) * cp.mu_factor_x
             smp = _sm.build_slipmin_problem(prob, force=d * f_full, mu=mu_b, fz=cout.fz_est,
                                             fy=cout.fy_est)
-            smp = _sm.demand_within_reach(smp, res_lp)
+            smp = _sm.demand_within_reach(smp, res_lp, free_yaw=var.yaw < 0.5)
             smc = eqx.tree_at(lambda c: c.yaw_penalty, slipmin_config,
                               var.yaw * jnp.asarray(slipmin_config.yaw_penalty, float))
             res_sm = _sm.solve_slipmin(smp, smc)
