@@ -42,6 +42,16 @@ chatter (mean |ΔT| per 15 ms period over the wheels) [N·m], yaw disturbance (p
 and peak |ψ| [deg]; on a straight line the driver's corrections included), final |y| [m],
 battery energy [kJ], peak and RMS plant tire utilisation |F|/(μF_z) [-].
 
+**Findings** (full run, 3 s, shared 2-core CPU; table in the issue-15 closing note):
+the main-loop slip-min mode reproduces the traction loop's slip-min variants (same KPIs to
+the printed digits; the μ step differs, a road patch there). Without PER's yaw controller
+slip-min does not spin in the corner (no SPUN_OUT: peak |β| 8.2° at full pedal, 9.1° at 40 %)
+but runs wide and off the path at full pedal (path error 10.5 m against 4.3 m with yaw
+control); with yaw control through the allocator mode |β| stays at the LP's level (1.7°, 3.4°
+against 1.7°, 3.1°). From rest at μ × 0.5 every variant without a slip controller (PER's
+T_SL, MFC, slip-min) stays spinning (0.48 m in 3 s): slip-min's capacity belief is the
+dry-road μ and at full pedal its demand is PER's maximal force, so it cannot help there.
+
 **Parity** (`--parity N`): N random TVS_SPEC 7 problems (`allocation.cases.random_inputs`)
 with random demanded force, μ and loads; `solve_slipmin` (float32) against the same QP solved
 exactly with qpsolvers/DAQP (float64), and the regularised z against the exact LP optimum.

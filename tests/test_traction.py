@@ -225,6 +225,13 @@ def test_closed_loop_comparison_smoke(tmp_path, capsys):
     low = t["low_mu"]
     assert low["src"]["slip_rms_vs_target"] < 0.5 * low["none"]["slip_rms_vs_target"]
     assert low["src"]["distance_m"] > low["none"]["distance_m"]
+    # the controller's own slip-min mode in `simulate` runs the same stages as the traction
+    # loop's slip-min variant (cap = T_max there): the same trajectory up to float rounding
+    # (measured: equal to the printed 3 decimals on both scenarios)
+    for sn in ("low_mu", "split_mu"):
+        for main, loop in (("main_lp", "none"), ("main_slipmin", "slipmin")):
+            for kpi in ("distance_m", "speed_m_s", "heading_peak_deg"):
+                assert abs(t[sn][main][kpi] - t[sn][loop][kpi]) < 1e-2, (sn, main, kpi)
 
 
 def test_bad_parameters_raise():
