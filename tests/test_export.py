@@ -610,3 +610,28 @@ def test_c_header_reader_accepts_a_path(tmp_path):
     assert export.read_c_header(p) == export.per_values(_cp())
     with pytest.raises(UserError, match="no such C header"):
         export.read_c_header(tmp_path / "missing.h")
+
+
+
+def test_static_settings_survive_result_and_export_round_trips():
+    # A tuned `tvsjax` controller (loss-aware power row at free-rolling speeds) must come back
+    # from result.json and from a JSON/TOML export with those settings, not PER22's defaults.
+    import json as _json
+    import tomllib as _tomllib
+
+    from tvsjax.controller import ControllerParams
+    from tvsjax.tuning.report import controller_dict, controller_static
+
+    cp = ControllerParams.preset("tvsjax", yaw_form="friction")
+    res = {"controller": controller_dict(cp), "controller_static": controller_static(cp)}
+    back = export.controller_from_result(res)
+    assert (back.power_row, back.power_speed, back.yaw_form) == ("loss_aware", "free_rolling",
+                                                                 "friction")
+    prov = {"package_version": "test"}
+    for doc in (_json.loads(export.to_json(back, prov)),
+                _tomllib.loads(export.to_toml(back, prov))):
+        again = export.controller_from_export(doc)
+        assert (again.power_row, again.power_speed, again.yaw_form) == (
+            "loss_aware", "free_rolling", "friction")
+    with pytest.raises(UserError, match="power_speed"):
+        export.controller_from_result({**res, "controller_static": {"power_speed": "slip"}})

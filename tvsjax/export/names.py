@@ -25,6 +25,11 @@ from tvsjax.controller import ControllerParams
 PERIOD = "period"
 """Name of the static controller period in `ControllerParams` (PER's `t`)."""
 
+SETTINGS = ("allocation_mode", "power_row", "power_speed", "yaw_form")
+"""The static string settings of `ControllerParams` that an export carries beside the values
+(PER's startup.m has no names for them: PER's controller is `allocation_mode = "lp"`,
+`power_row = "per22"`, `power_speed = "measured"`, `yaw_form = "table"`)."""
+
 VARIABLE_LENGTH = {"yaw_v": "yaw_rmax", "tire.c_fz": "tire.c_val"}
 """Spline arrays whose length a re-fit may change (knots: values; they come in pairs)."""
 
@@ -209,7 +214,10 @@ def controller_from_result(
 
     The table maps every `tvsjax.params.leaf_names(ControllerParams.per22())` name to a number
     or list; set one by one on `ControllerParams.per22()`. An optional `period` [s] sets the
-    static controller period. Missing or unknown names raise `UserError` naming them.
+    static controller period; an optional `controller_static` object of `result` (a tuning
+    result's) sets the `SETTINGS` (`with_settings`; tuning never changes them, so the tuned
+    and the baseline controller share it). Missing or unknown names raise `UserError` naming
+    them.
     """
     table = result.get(key)
     if not isinstance(table, Mapping):
@@ -226,6 +234,11 @@ def controller_from_result(
         cp = set_value(cp, n, table[n], source=f"{source}: {key}")
     if PERIOD in table:
         cp = with_period(cp, table[PERIOD], source=f"{source}: {key}")
+    static = result.get("controller_static")
+    if static is not None:
+        if not isinstance(static, Mapping):
+            raise UserError(f"{source}: 'controller_static' must be an object of settings")
+        cp = with_settings(cp, static, source=f"{source}: controller_static")
     check_splines(cp, f"{source}: {key}")
     return cp
 
@@ -245,6 +258,36 @@ def controller_table(cp: ControllerParams) -> dict[str, float | list[float]]:
         out[n] = plain(_params.get(cp, n))
     out[PERIOD] = float(cp.period)
     return out
+
+
+def controller_settings(cp: ControllerParams) -> dict[str, str]:
+    """`{setting: value}` of the static string settings `SETTINGS` of `cp`."""
+    return {k: getattr(cp, k) for k in SETTINGS}
+
+
+def with_settings(cp: ControllerParams, settings: Mapping[str, Any], *,
+                  source: str) -> ControllerParams:
+    """`cp` with the static settings of `settings` (`SETTINGS` keys; other keys such as
+    `period` are ignored here). A bad value raises `UserError` naming it and the choices."""
+    from tvsjax.allocator import POWER_ROWS
+    from tvsjax.controller import ALLOCATION_MODES, POWER_SPEEDS, YAW_FORMS
+
+    choices = {"allocation_mode": ALLOCATION_MODES, "power_row": POWER_ROWS,
+               "power_speed": POWER_SPEEDS, "yaw_form": YAW_FORMS}
+    kw = {}
+    for k in SETTINGS:
+        if k in settings:
+            v = settings[k]
+            if v not in choices[k]:
+                raise UserError(f"{source}: {k} = {v!r}: choose one of {', '.join(choices[k])}")
+            kw[k] = v
+    return dataclasses.replace(cp, **kw) if kw else cp
+
+
+def settings_line(cp: ControllerParams) -> str:
+    """One comment line naming the static settings (MATLAB and C exports)."""
+    return "controller settings (static, no startup.m names): " + ", ".join(
+        f"{k} = {v}" for k, v in controller_settings(cp).items())
 
 
 def plain(x: Any) -> float | list[float]:
