@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -42,3 +43,13 @@ def test_per22_constant_velocity_turn_smoke(tmp_path, capsys):
             assert st["yaw_rate"] > 0.05 and st["ay"] > 0.5  # a right turn
             assert r[label]["status"]["flags"] == ["OK"]
     assert (tmp_path / "config.toml").read_text().count("[[scenario]]") == 2
+
+
+@pytest.mark.slow
+def test_track_lap_smoke(tmp_path, capsys):
+    mod = _load("track_lap")
+    assert mod.main(["--smoke", "--out", str(tmp_path)]) == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert {r["variant"] for r in s["rows"]} == {"no_tv", "per22", "tvsjax"}
+    for r in s["rows"]:  # a quarter lap at 11 m/s: about 70 m / 11 m/s
+        assert 4.0 < r["path_time"] < 10.0 and np.isfinite(r["energy"])
