@@ -81,14 +81,17 @@ regen floor). **Decision:** the differentiable solver solves the linear problem 
 and differentiates that solve. The orthant is the sign pattern of its own power-free optimum
 (stage A) where the power row is inactive there (then that is the optimum), and otherwise the
 sign pattern of the Lagrangian minimiser at the power multiplier found by a fixed-work
-bisection on the concave dual (`_dual_orthant`: 24 steps on log μ, each with an exact yaw
+bisection on the concave dual (`_dual_orthant`: 16 steps on log μ, each with an exact yaw
 multiplier): where the battery limit binds, the optimum often regenerates on an inner wheel to
 pay for the outer ones, an orthant the power-free optimum does not have. Measured against the
 exact solver on 400 random problems (seed 12): max torque error 3.6e-4 N·m where the power row
 binds (24 problems, 14 of them regenerating), and on the default tune job's held-out runs the
 closed-loop objective of the differentiable and exact allocators differs by 0.003 (it was 1.40
 with the power-free orthant, which yaw-relaxed 28 % of the steps the exact solver met). Not
-covered: a binding regen FLOOR (P ≥ P_lo, a non-convex set) keeps the power-free orthant. An
+covered: a binding regen FLOOR (P ≥ P_lo, a non-convex set) keeps the power-free orthant.
+Cost: the bisection makes the loss-aware solve about 3× slower than with the power-free orthant
+(4096 problems under `jit(vmap)` on this 2-core CPU, loaded: 68 ms against 21 ms; PER's row
+8.4 ms); 10 steps gave the same torques on the test problems, 16 leave a margin. An
 exact in-JAX enumeration of the kinked active sets (328 of them) matched the exact solver in
 float64 but selected wrong candidates in float32 under `jit(vmap)` and was not kept.
 `yaw_range` uses the exact

@@ -307,7 +307,7 @@ def _nu_kinked(mu, tref, c, a, pp, pn, eps, lb, ub, b):
 _MU_RANGE = (1e-6, 1e4)
 """Bracket of the scaled power multiplier searched by `_dual_orthant` (scaled units: c, p and
 the torques are O(1), ε = O(0.01), so μ ≈ c/p = O(1) binds; the bracket is ~10 decades wide)."""
-_MU_ITERATIONS = 24
+_MU_ITERATIONS = 16
 
 
 def _dual_orthant(tref, c, a, pp, pn, eps, lb, ub, b, phi):
