@@ -24,6 +24,7 @@ mu_road = 0.6               # one value for all wheels or 4 (FL, FR, RL, RR)
 
 [controller]                # tvsjax.controller.ControllerParams (p_gain, yaw_rmax, ...)
 allocation_mode = "lp"      # "lp" (PER's LP, default) | "slipmin" (slip-minimisation)
+power_speed = "measured"    # power-row wheel speeds: "measured" (PER) | "free_rolling"
 [driver]                    # tvsjax.driver.DriverParams (kp, ki, ...)
 
 [[scenario]]                # one table per manoeuvre (or family of manoeuvres)
@@ -42,7 +43,8 @@ List-valued builder arguments expand into the cartesian product of all of them; 
 named `<name>_<key><value>...` (e.g. `cvt_speed6`, `cvt_speed9`, ...). Override values are
 values, never products (a list there is a per-wheel or per-knot vector). The static settings
 `car.n_substeps`, `car.integrator`, `controller.period`, `controller.power_row`,
-`controller.yaw_form` and `controller.allocation_mode` fix the compiled program, so they are
+`controller.power_speed`, `controller.yaw_form` and `controller.allocation_mode` fix the
+compiled program, so they are
 allowed in the global `[car]` / `[controller]` sections only (one setting per job).
 
 The range checks: the unit, allowed range and plausible range declared on each parameter's field

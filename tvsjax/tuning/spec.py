@@ -116,7 +116,7 @@ smoothness = 0.0        # spline smoothness penalty on second differences of log
 duration = 3.0
 
 [controller]
-preset = "tvsjax"       # PER22 with the loss-aware power row (the allocation does not fight)
+preset = "tvsjax"       # PER22, loss-aware power row at free-rolling wheel speeds (no fighting)
 
 [[train]]
 kind = "constant_velocity_turn"
