@@ -56,7 +56,11 @@ def _flag_names(code: int) -> list[str]:
     return names or ["OK"]
 
 
-def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=print,
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_log,
         max_seconds: float | None = None, on_chunk=None) -> dict:
     """Run the campaign; stops early (at a chunk boundary) after `max_seconds`. `on_chunk`
     gets the summary so far after every chunk (the script writes it, so a killed or
@@ -74,12 +78,22 @@ def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=pri
     top_kpi = {k: [] for k in ("yaw_rms", "beta_peak", "torque_chatter")}
     t0 = time.time()
     t_first = None
-    for start in range(0, n, chunk):
+
+    def padded(start):
         part = cases[start : start + chunk]
         m = len(part)
         if m < chunk:  # pad to the compiled shape
             part = np.concatenate([part, np.repeat(part[:1], chunk - m)])
-        res, grads = evaluate(env.build(part, duration))
+        return part, m
+
+    starts = list(range(0, n, chunk))
+    part, m = padded(0)
+    pending = evaluate(env.build(part, duration))  # dispatched asynchronously
+    for j, start in enumerate(starts):
+        res, grads = pending
+        if j + 1 < len(starts):  # build (host) and dispatch the next chunk while this one runs
+            nxt = padded(starts[j + 1])
+            pending = evaluate(env.build(nxt[0], duration))
         res = jax.tree.map(lambda a, m=m: np.asarray(a)[:m], res)
         grads = {k: np.asarray(v)[:m] for k, v in grads.items()}
         if t_first is None:
@@ -118,6 +132,8 @@ def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=pri
         if max_seconds is not None and time.time() - t0 > max_seconds and done < n:
             log(f"stopping after {done} cases: --max-seconds {max_seconds:g} reached")
             break
+        if j + 1 < len(starts):
+            part, m = nxt
     return summary
 
 

@@ -1,0 +1,103 @@
+"""Regression: the non-finite gradients of the fuzz campaign at standstill + split μ (issue 12).
+
+`experiments/fuzz_envelope.py` found a few cases (about 1 in 2 000 of all cases, all with v0 = 0
+and the left wheels on low friction) whose states and KPIs are finite but whose reverse-mode
+gradients are NaN. They were first blamed on the differentiable allocator's reverse pass. Found
+instead (a case of the current code, `envelope.sample(default_rng(5), ...)`, kind step_steer,
+v0 = 0, steer −110.38°, μ 0.6476, mass ×1.0642, mu_left 0.2453 → floored to μ 0.2; its 64
+neighbours at ±1e-4° steer fail in 48 of 64):
+
+- the allocator's VJP is finite on every recorded closed-loop problem of these runs (all 133
+  steps, random cotangents); a custom-VJP probe around each stage of the period shows the first
+  non-finite cotangent in the PLANT step, after the incoming cotangent has grown to ~4e34;
+- the growth is the discrete plant map itself: near the end the car coasts at 0.12 m/s with
+  zero torque (pedal < 0 below the regen speed) and the front-left wheel (μ 0.2, wheel angle
+  beyond 25°) chatters in ω 0.75–0.94 rad/s; there ∂ω⁺_FL/∂ω_FL of one 15 ms step is ≈ +37 or
+  −41 (central differences of the forward map agree with AD), so the adjoint grows ×15–50 per
+  step and overflows float32 after ~25 steps; inf·0 then gives NaN;
+- the forward map is genuinely sensitive there: ±1e-5 relative changes of the mass switch the
+  run between two end states (the wheel spinning up to 6 rad/s, or the chatter), so the loss
+  is not a smooth function of the parameters at these points;
+- holding W constant under differentiation (`Ros2(frozen_jacobian=True)`) leaves the same 48 of
+  64 non-finite: it is not the second-order terms of the implicit integrator.
+
+So no double-where can remove it (there is no 0/0 or inf·0 at a singular point of a formula):
+the exact derivative of the discrete map is astronomically large. These tests pin that
+diagnosis at the concrete state, so a future change to the low-speed plant numerics is
+measured against it.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tvsjax import dynamics as dyn
+
+# The plant state, parameters and command of one chattering step of the case above (dumped
+# from the closed loop at float32; mass 296·1.06423 kg, μ_road = 0.6476·(0.2/0.6476, 1, ...)).
+MASS = 315.01153564453125
+MU_ROAD = (0.20000000298023224, 0.6475703120231628, 0.20000000298023224, 0.6475703120231628)
+STATE = {
+    "vx": 0.12394756078720093,
+    "vy": -0.02958892099559307,
+    "r": -0.03770744428038597,
+    "omega": (0.80484539270401, 0.7171409130096436, 0.45093685388565063, 0.6611225605010986),
+    "ax": 0.09790609776973724,
+    "ay": -0.10655292123556137,
+}
+STEER_WHEEL = -1.9264886379241943  # rad
+PERIOD = 0.015  # s
+
+
+@pytest.fixture(scope="module")
+def step_map():
+    f32 = jnp.float32
+    pp = dyn.PlantParams.per22()
+    pp = eqx.tree_at(lambda p: (p.mass, p.mu_road), pp,
+                     (jnp.asarray(MASS, f32), jnp.asarray(MU_ROAD, f32)))
+    st = dyn.PlantState.initial(0.0, params=pp)
+    st = eqx.tree_at(lambda s: (s.ax, s.ay), st,
+                     (jnp.asarray(STATE["ax"], f32), jnp.asarray(STATE["ay"], f32)))
+    inp = dyn.PlantInput(steer=jnp.asarray(STEER_WHEEL, f32), torque=jnp.zeros(4, f32),
+                         brake=jnp.asarray(0.0, f32))
+
+    def f(y):
+        s = eqx.tree_at(lambda s: (s.vx, s.vy, s.r, s.omega), st, (y[0], y[1], y[2], y[3:]))
+        new, _ = dyn.step(pp, s, inp, PERIOD)
+        return jnp.concatenate([jnp.stack([new.vx, new.vy, new.r]), new.omega])
+
+    y0 = jnp.asarray([STATE["vx"], STATE["vy"], STATE["r"], *STATE["omega"]], f32)
+    return jax.jit(f), y0
+
+
+def test_reverse_pass_of_the_chattering_step_is_exact(step_map):
+    """The plant step's reverse-mode Jacobian at the chattering state is finite and equals the
+    central difference of the forward map (h = 1e-4 rad/s; the map's curvature moves the
+    quotient by ~5e-4 relative between h = 1e-4 and 1e-3, float32 rounding by ~1e-5/h·|f|)."""
+    f, y0 = step_map
+    jac = np.asarray(jax.jit(jax.jacrev(f))(y0))
+    assert np.all(np.isfinite(jac))
+    h = 1e-4
+    e = jnp.zeros(7, y0.dtype).at[3].set(h)
+    fd = (np.asarray(f(y0 + e)) - np.asarray(f(y0 - e))) / (2 * h)
+    np.testing.assert_allclose(jac[3, 3], fd[3], rtol=1e-2)
+
+
+def test_chattering_step_is_expanding(step_map):
+    """The diagnosis: one 15 ms step of the coasting car multiplies a perturbation of the
+    front-left wheel speed by |∂ω⁺/∂ω| > 10 (≈ 37 measured, by central differences of the
+    FORWARD map, no AD), and the state stays bounded (the wheel chatters): products of such
+    steps overflow float32 within ~25 steps. If the low-speed plant numerics are changed so
+    that this step contracts, this test fails and the fuzz campaign's gradient count should
+    be re-measured."""
+    f, y0 = step_map
+    y1 = np.asarray(f(y0))
+    assert np.all(np.isfinite(y1)) and 0.5 < y1[3] < 1.2  # bounded: ω_FL stays in the chatter
+    h = 1e-4
+    e = jnp.zeros(7, y0.dtype).at[3].set(h)
+    fd = (np.asarray(f(y0 + e))[3] - np.asarray(f(y0 - e))[3]) / (2 * h)
+    assert abs(fd) > 10.0
