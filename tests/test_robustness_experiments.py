@@ -51,3 +51,6 @@ def test_kill_trials_smoke(tmp_path):
     s = json.loads((tmp_path / "trials.json").read_text())
     for job in ("tune", "sweep"):
         assert s["jobs"][job]["n"] == 1 and s["jobs"][job]["identical"] == 1
+        # the kill landed after a committed step/part and before the final output
+        (trial,) = s["jobs"][job]["trials"]
+        assert trial["killed_mid_run"] and 1 <= trial["killed_at_unit"] <= trial["units"]
