@@ -1,11 +1,11 @@
-"""Regression: the non-finite gradients of the fuzz campaign at standstill + split μ (issue 12).
+"""Regression: the non-finite gradients of the fuzz campaign at low speed and friction (issue 12).
 
-`experiments/fuzz_envelope.py` found a few cases (about 1 in 2 000 of all cases, all with v0 = 0
-and the left wheels on low friction) whose states and KPIs are finite but whose reverse-mode
-gradients are NaN. They were first blamed on the differentiable allocator's reverse pass. Found
-instead (a case of the current code, `envelope.sample(default_rng(5), ...)`, kind step_steer,
-v0 = 0, steer −110.38°, μ 0.6476, mass ×1.0642, mu_left 0.2453 → floored to μ 0.2; its 64
-neighbours at ±1e-4° steer fail in 48 of 64):
+`experiments/fuzz_envelope.py` found a few cases (15 of 89 792 with seed 0; 11 of them with
+v0 = 0, 13 with some wheel on low friction, μ 0.2–0.4) whose states and KPIs are finite but
+whose reverse-mode gradients are NaN. They were first blamed on the differentiable allocator's
+reverse pass. Found instead, on one such case of the current code (from
+`envelope.sample(default_rng(5), ...)`: step_steer, v0 = 0, steer −110.38°, μ 0.6476, mass
+×1.0642, mu_left 0.2453, floored to μ 0.2; of its 64 neighbours at ±1e-4° steer 48 fail):
 
 - the allocator's VJP is finite on every recorded closed-loop problem of these runs (all 133
   steps, random cotangents); a custom-VJP probe around each stage of the period shows the first
@@ -21,10 +21,11 @@ neighbours at ±1e-4° steer fail in 48 of 64):
 - holding W constant under differentiation (`Ros2(frozen_jacobian=True)`) leaves the same 48 of
   64 non-finite: it is not the second-order terms of the implicit integrator.
 
-So no double-where can remove it (there is no 0/0 or inf·0 at a singular point of a formula):
-the exact derivative of the discrete map is astronomically large. These tests pin that
-diagnosis at the concrete state, so a future change to the low-speed plant numerics is
-measured against it.
+(Diagnosed on that standstill case; the few others, e.g. an acceleration at 18 m/s with μ 0.2
+on the left, were not taken apart.) So no double-where can remove it: there is no 0/0 or inf·0
+at a singular point of a formula, the exact derivative of the discrete map is astronomically
+large. These tests pin that diagnosis at the concrete state, so a future change to the
+low-speed plant numerics is measured against it.
 """
 
 from __future__ import annotations
