@@ -94,6 +94,17 @@ def _pad(t: Sequence[float], v: Sequence[float], n: int, what: str):
     return t, v
 
 
+N_ENTRY = 8
+"""Path vertices of the 5 m straight entry before a circuit or circle (`_after_entry`)."""
+
+
+def _after_entry(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The path (x, y) of N_PATH − N_ENTRY vertices starting at the origin heading +x, preceded
+    by 5 m of straight entry along −x (the car starts at the origin)."""
+    xe = np.linspace(-5.0, 0.0, N_ENTRY, endpoint=False)
+    return np.concatenate([xe, x]), np.concatenate([np.zeros(N_ENTRY), y])
+
+
 def _straight_path(length: float = 400.0):
     x = np.linspace(-5.0, length, N_PATH)
     return x, np.zeros_like(x)
@@ -352,14 +363,9 @@ def skidpad(
     """Constant-radius circle (FS skidpad centre line, radius 9.125 m), path-following.
 
     The path is 5 m of straight entry then `laps` circles to the right (or left)."""
-    n_entry = 8
-    xe = np.linspace(-5.0, 0.0, n_entry, endpoint=False)
-    phi = np.linspace(0.0, 2 * np.pi * laps, N_PATH - n_entry)
+    phi = np.linspace(0.0, 2 * np.pi * laps, N_PATH - N_ENTRY)
     sgn = 1.0 if right else -1.0
-    xc = radius * np.sin(phi)
-    yc = sgn * radius * (1.0 - np.cos(phi))
-    x = np.concatenate([xe, xc])
-    y = np.concatenate([np.zeros(n_entry), yc])
+    x, y = _after_entry(radius * np.sin(phi), sgn * radius * (1.0 - np.cos(phi)))
     if duration is None:
         duration = 2 * np.pi * radius * laps / max(speed, 1.0)
     return make(duration=duration, v0=speed, path=(x, y), lookahead_time=0.3, lookahead_min=2.5)
@@ -486,12 +492,9 @@ def constant_radius(
         raise UserError(f"constant_radius: speeds must be > 0 m/s, got {v_start}, {v_end}")
     dist = 0.5 * (v_start + v_end) * duration + 2 * radius
     laps = dist / (2 * np.pi * radius) + 0.25
-    n_entry = 8
-    xe = np.linspace(-5.0, 0.0, n_entry, endpoint=False)
-    phi = np.linspace(0.0, 2 * np.pi * laps, N_PATH - n_entry)
+    phi = np.linspace(0.0, 2 * np.pi * laps, N_PATH - N_ENTRY)
     sgn = 1.0 if right else -1.0
-    x = np.concatenate([xe, radius * np.sin(phi)])
-    y = np.concatenate([np.zeros(n_entry), sgn * radius * (1.0 - np.cos(phi))])
+    x, y = _after_entry(radius * np.sin(phi), sgn * radius * (1.0 - np.cos(phi)))
     return make(
         duration=duration,
         v0=v_start,
@@ -523,14 +526,11 @@ def track(
         raise UserError(f"track: laps must be in (0, 5], got {laps}")
     x, y = (_circuits.builtin_circuit() if centreline == ""
             else _circuits.read_centreline(centreline))
-    n_entry = 8
-    xr, yr, length = _circuits.lap_path(x, y, laps, N_PATH - n_entry, name=centreline)
-    xe = np.linspace(-5.0, 0.0, n_entry, endpoint=False)
+    xr, yr, length = _circuits.lap_path(x, y, laps, N_PATH - N_ENTRY, name=centreline)
     if duration is None:
         duration = 1.25 * laps * length / speed
-    return make(duration=duration, v0=speed, path=(np.concatenate([xe, xr]),
-                                                   np.concatenate([np.zeros(n_entry), yr])),
-                lookahead_time=0.35, lookahead_min=3.0)
+    return make(duration=duration, v0=speed, path=_after_entry(xr, yr), lookahead_time=0.35,
+                lookahead_min=3.0)
 
 
 BUILDERS = {
