@@ -21,11 +21,15 @@ reverse pass. Found instead, on one such case of the current code (from
 - holding W constant under differentiation (`Ros2(frozen_jacobian=True)`) leaves the same 48 of
   64 non-finite: it is not the second-order terms of the implicit integrator.
 
-(Diagnosed on that standstill case; the few others, e.g. an acceleration at 18 m/s with μ 0.2
-on the left, were not taken apart.) So no double-where can remove it: there is no 0/0 or inf·0
-at a singular point of a formula, the exact derivative of the discrete map is astronomically
-large. These tests pin that diagnosis at the concrete state, so a future change to the
-low-speed plant numerics is measured against it.
+(Diagnosed on that standstill case.) The cause was the integrator's guard, not the physics:
+the wheel crossed its force peak within a 2.5 ms substep, and the guard then ZEROED its
+positive own-spin diagonal in W, i.e. stepped it explicitly, so it overshot back and forth
+across the peak. The converged map (n_substeps 12, 60, 240) contracts there: ∂ω⁺/∂ω ≈ 0.014,
+ω_FL after the step 0.4995 rad/s, where the old 6-substep map gave 0.884. The guard now
+mirrors the diagonal (−|d|, `dynamics.linearise`), and the 6-substep map matches the
+converged one. Re-running the campaign's 18 failing cases (and 54 neighbours): 2 of 18 (3 of
+72) still non-finite, in closed loops whose torque alternates ±25 N·m every period on μ ≈ 0.25
+(see the closing note of issue 12).
 """
 
 from __future__ import annotations
@@ -88,17 +92,35 @@ def test_reverse_pass_of_the_chattering_step_is_exact(step_map):
     np.testing.assert_allclose(jac[3, 3], fd[3], rtol=1e-2)
 
 
-def test_chattering_step_is_expanding(step_map):
-    """The diagnosis: one 15 ms step of the coasting car multiplies a perturbation of the
-    front-left wheel speed by |∂ω⁺/∂ω| > 10 (≈ 37 measured, by central differences of the
-    FORWARD map, no AD), and the state stays bounded (the wheel chatters): products of such
-    steps overflow float32 within ~25 steps. If the low-speed plant numerics are changed so
-    that this step contracts, this test fails and the fuzz campaign's gradient count should
-    be re-measured."""
+def _step_with(n_substeps):
+    f32 = jnp.float32
+    pp = dyn.PlantParams.per22(n_substeps=n_substeps)
+    pp = eqx.tree_at(lambda p: (p.mass, p.mu_road), pp,
+                     (jnp.asarray(MASS, f32), jnp.asarray(MU_ROAD, f32)))
+    st = dyn.PlantState.initial(0.0, params=pp)
+    st = eqx.tree_at(lambda s: (s.ax, s.ay), st,
+                     (jnp.asarray(STATE["ax"], f32), jnp.asarray(STATE["ay"], f32)))
+    inp = dyn.PlantInput(steer=jnp.asarray(STEER_WHEEL, f32), torque=jnp.zeros(4, f32),
+                         brake=jnp.asarray(0.0, f32))
+    y0 = jnp.asarray([STATE["vx"], STATE["vy"], STATE["r"], *STATE["omega"]], f32)
+    s = eqx.tree_at(lambda s: (s.vx, s.vy, s.r, s.omega), st, (y0[0], y0[1], y0[2], y0[3:]))
+    new, _ = jax.jit(lambda s: dyn.step(pp, s, inp, PERIOD))(s)
+    return np.asarray([new.vx, new.vy, new.r, *np.asarray(new.omega)])
+
+
+def test_coasting_step_contracts_and_matches_the_converged_map(step_map):
+    """The regression test of the fix: at the state where the old guard chattered, one 15 ms
+    step of the default plant (6 substeps) CONTRACTS a perturbation of ω_FL (|∂ω⁺/∂ω| < 0.1;
+    the converged map gives 0.014, the old guard +37, both measured by central differences
+    of the forward map, no AD) and lands where the converged map lands: within 2e-3 in every
+    velocity state [m/s, rad/s] of 240 substeps (measured 3.1e-4; the old guard was 0.38 rad/s
+    off in ω_FL)."""
     f, y0 = step_map
     y1 = np.asarray(f(y0))
-    assert np.all(np.isfinite(y1)) and 0.5 < y1[3] < 1.2  # bounded: ω_FL stays in the chatter
+    assert np.all(np.isfinite(y1))
     h = 1e-4
     e = jnp.zeros(7, y0.dtype).at[3].set(h)
     fd = (np.asarray(f(y0 + e))[3] - np.asarray(f(y0 - e))[3]) / (2 * h)
-    assert abs(fd) > 10.0
+    assert abs(fd) < 0.1
+    converged = _step_with(240)
+    np.testing.assert_allclose(y1, converged, atol=2e-3, rtol=0)

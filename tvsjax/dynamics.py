@@ -93,9 +93,12 @@ tangents + one arrow solve per stage. The scheme is an `Integrator` object (`Ros
 `LinearlyImplicitEuler`, first order, ~20 % cheaper and less accurate, kept for comparison);
 configuration files name them "ros2" and "euler" (`INTEGRATORS`, `integrator_from`). The
 substep is a sequence of named stages (`substep`: loads, motors, wheel-force model,
-linearisation, integrator step, energy, pose). Guard: a positive wheel diagonal (tire past its
-peak, $\partial F_x/\partial S < 0$, a spinning wheel) is removed from $J$ (that part is then
-explicit) so $I - \gamma hJ$ never becomes singular. Positions and heading use the trapezoidal
+linearisation, integrator step, energy, pose). Guard: a positive wheel diagonal $d$ (tire past its
+peak, $\partial F_x/\partial S < 0$, a spinning or locking wheel) is mirrored to $-d$ in $W$,
+so $I - \gamma hW$ never becomes singular and a wheel crossing its force peak within a
+substep is damped rather than stepped explicitly (zeroing it, as before, let a coasting wheel
+on low μ chatter across the peak with a step map 37× expanding where the converged map
+contracts; `linearise`). Positions and heading use the trapezoidal
 rule on the velocities. The loads, lagged by one substep, and the piecewise motor limits make
 the overall convergence first order in h with a small constant.
 
@@ -658,8 +661,12 @@ def linearise(
     Per wheel the tire force depends on the velocity states only through (α, S): the tire's
     partials ∂(F_x, F_y)/∂(α, S) come from two forward-mode tangents of `tire.forces_at` (the
     fits reused), the kinematic partials ∂(α, S)/∂(v_x, v_y, r, ω_i) from four tangents of
-    the cheap kinematics, and the chain rule joins them. Guard: a positive wheel diagonal (tire
-    past its peak) is removed, so I − γhW stays regular.
+    the cheap kinematics, and the chain rule joins them. Guard: a positive wheel diagonal d (tire
+    past its peak) is replaced by −d, so I − γhW stays regular and the wheel's stage is damped.
+    It used to be set to 0 (that wheel then stepped explicitly); at walking speed on low μ
+    that made a coasting wheel chatter across its force peak, a 2.5 ms substep map with
+    |∂ω⁺/∂ω| ≈ 37 per 15 ms where the converged map (n_substeps 12…60) contracts to 0.01,
+    and the adjoint overflowed float32 (tests/test_standstill_gradients.py, issue 12).
 
     Derivatives: by default (`frozen` False) W is differentiated like every other quantity, so
     `jax.grad`/`jax.jvp` of a simulation give the exact derivative of the discrete map (second-
@@ -700,10 +707,11 @@ def linearise(
     on_spin = jnp.zeros((4, 1), dtype=dt).at[3].set(1.0)
     dtb, dtrr = sg(on_spin * dtb), sg(on_spin * dtrr)
     # guard: a wheel whose own-spin derivative is positive (tire past its peak) gets a modified
-    # dF_x/dω that makes it 0, so I − γhW stays regular (W-method: the order is kept)
+    # dF_x/dω that makes it −|d|, its mirror image, so I − γhW stays regular and the stage
+    # damps instead of stepping explicitly (W-method: the order is kept; see the docstring)
     m, izz, jw = p.mass, p.izz, p.j_wheel
     d_own = -(dtb[3] + dtrr[3] + p.r_eff * dfx[3]) / jw
-    e = sg(jnp.maximum(d_own, 0.0) * jw / p.r_eff)
+    e = sg(2.0 * jnp.maximum(d_own, 0.0) * jw / p.r_eff)
     dfx = dfx.at[3].add(e)
     dw = _Wheel(
         fx=dfx, fy=dfy, fxb=dfx * cs - dfy * sn, fyb=dfx * sn + dfy * cs, t_brake=dtb, t_rr=dtrr
