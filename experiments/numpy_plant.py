@@ -197,7 +197,7 @@ class NumpyPlant:
                 dw[j] = (forces(yj) - w0) / eps[None]
         m, izz, jw, reff = p["mass"], p["izz"], p["j_wheel"], p["r_eff"]
         d_own = -(dw[3, 4] + dw[3, 5] + reff * dw[3, 0]) / jw
-        e = np.maximum(d_own, 0) * jw / reff
+        e = 2.0 * np.maximum(d_own, 0) * jw / reff  # mirrored, as tvsjax.dynamics.linearise
         dw[3, 0] += e
         dw[3, 2] += e * np.cos(steer)
         dw[3, 3] += e * np.sin(steer)
