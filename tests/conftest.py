@@ -8,11 +8,33 @@ exact solvers) use the `x64` fixture, which enables it for that test only throug
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+
+from tvsjax._progress import CACHE_ENV, enable_compilation_cache  # noqa: E402
+
+# One persistent compilation cache for the whole test session, in a fresh temporary directory
+# (never the user's ~/.cache: a run is hermetic, and its timing does not depend on what an
+# earlier run left there), switched on before the first test, and inherited through the
+# environment by the CLI (in-process and subprocess) and by the experiment scripts. A program
+# compiled again later in the session -- after `_release_compiled_programs` below, by a new
+# `jit` wrapper of the same function, or in a subprocess -- is then loaded instead of compiled.
+# TVSJAX_COMPILATION_CACHE set by the caller wins ("0" switches the cache off).
+_OWN_CACHE = None
+if CACHE_ENV not in os.environ:
+    _OWN_CACHE = tempfile.mkdtemp(prefix="tvsjax-test-jax-cache-")
+    os.environ[CACHE_ENV] = _OWN_CACHE
+enable_compilation_cache()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _OWN_CACHE is not None and not hasattr(session.config, "workerinput"):
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 @pytest.fixture

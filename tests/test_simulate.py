@@ -225,11 +225,15 @@ def test_frozen_jacobian_gradient_is_a_descent_quality_approximation(x64):
     assert cos > 0.999, cos
 
 
-def test_chunked_batch_matches_one_vmap():
-    # SimConfig.chunk: a loop over chunks inside the compiled call (2 + remainder 1 here)
-    scs = sim.stack_scenarios([sim.Scenario.default(m) for m in _manoeuvres()[:3]])
-    a = sim.simulate_batch(scs, sim.SimConfig(duration=0.06))
-    b = sim.simulate_batch(scs, sim.SimConfig(duration=0.06, chunk=2))
+def test_chunked_batch_matches_one_vmap(batch64):
+    # SimConfig.chunk: a loop over chunks inside the compiled call (3 + remainder 1 here),
+    # against the module's one-vmap float64 batch of the same 4 scenarios (shared compile)
+    a, _ = batch64
+    with jax.enable_x64(True):
+        scs = sim.stack_scenarios([sim.Scenario.default(m) for m in _manoeuvres()])
+        b = _np(sim.simulate_batch(scs, sim.SimConfig(duration=DUR, chunk=3)))
     for x, y in zip(jax.tree.leaves(a.final_plant), jax.tree.leaves(b.final_plant), strict=True):
-        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-5)
-    assert np.array_equal(np.asarray(a.status), np.asarray(b.status))
+        np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-5)
+    assert np.array_equal(a.status, b.status)
+    # the same float64 arithmetic in two compiled programs: equal to round-off
+    np.testing.assert_allclose(b.kpis["yaw_rms"], a.kpis["yaw_rms"], rtol=1e-9)
