@@ -7,9 +7,8 @@ Reports, on the default JAX device:
   manoeuvre set, `--duration` seconds) for each batch in `--batches` (default 1e4, 1e5, 1e6);
   batches above `--chunk` scenarios run as several calls of one compiled chunk (the trace of a
   1e6 batch would not fit), the time covers all chunks;
-- the tuner's loss-and-gradient step of the default tune job (`tvsjax.tune.make_loss`, its
-  training scenarios tiled, reverse mode through the checkpointed loop) at `--tune-batch` x
-  `--tune-duration` (default 4096 x 10 s): compile+first
+- the tuner's loss-and-gradient step (`tvsjax.tune.make_loss`, reverse mode through the
+  checkpointed loop) at `--tune-batch` x `--tune-duration` (default 4096 x 10 s): compile+first
   call, step time, and the forward simulation of the same batch for the gradient/forward ratio;
 - peak device memory (`Device.memory_stats()["peak_bytes_in_use"]` where the backend reports
   it; on CPU the process's peak RSS instead) and the device description.
@@ -21,7 +20,6 @@ Reports, on the default JAX device:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib.util
 import os
 import pathlib
@@ -101,21 +99,12 @@ def bench_batches(batches, duration, chunk, repeats):
     return rows
 
 
-def tuning_batch(batch, duration):
-    """The default tune job (`tvsjax tune`), its training scenarios tiled to `batch`, its
-    simulation settings at `duration` [s]: (spec, scenarios, SimConfig). With batch 2 and 1.5 s
-    this is the program tests/test_tune.py::test_every_default_group_has_a_gradient compiles,
-    so the test suite compiles it once (its persistent compilation cache)."""
-    spec = tune.default_spec()
-    job = tune._config.build_job(spec.train)
-    n = jax.tree.leaves(job.scenarios)[0].shape[0]
-    sc = tune.take(job.scenarios, np.arange(batch) % n)
-    return spec, sc, dataclasses.replace(job.sim_config, duration=duration)
-
-
 def bench_tuning(batch, duration, repeats):
-    spec, sc, cfg = tuning_batch(batch, duration)
-    f = tune.make_loss(spec, cfg, sharpness=spec.tune["sharpness_start"])
+    bench = _bench_module()
+    sc = bench.scenario_batch(batch, duration)
+    cfg = sim.SimConfig(duration=duration)
+    spec = tune.default_spec()
+    f = tune.make_loss(spec, cfg)
     cp0 = jax.tree.map(lambda a: a[0], sc.controller)
     theta = tune.init_theta(spec.names, cp0)
     w = jnp.ones(batch)
@@ -169,7 +158,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.smoke:  # bench_closed_loop.py --smoke's shapes (its compiled loop is reused), chunked
         args.batches, args.duration, args.chunk = [2, 4], 0.3, 2
-        args.tune_batch, args.tune_duration, args.repeats = 2, 1.5, 1  # = test_tune's program
+        args.tune_batch, args.tune_duration, args.repeats = 2, 0.3, 1
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), {len(jax.devices())} device(s)")
     report = {
