@@ -28,8 +28,8 @@ across the peak. The converged map (n_substeps 12, 60, 240) contracts there: ∂
 ω_FL after the step 0.4995 rad/s, where the old 6-substep map gave 0.884. The guard now
 mirrors the diagonal (−|d|, `dynamics.linearise`), and the 6-substep map matches the
 converged one. Re-running the campaign's 18 failing cases (and 54 neighbours): 2 of 18 (3 of
-72) still non-finite, in closed loops whose torque alternates ±25 N·m every period on μ ≈ 0.25
-(see the closing note of issue 12).
+72) still non-finite, in closed loops whose torque chatters every period on μ ≈ 0.2–0.5. The
+full campaign again (seed 0, 1e5 cases): 5 non-finite gradients, none at standstill (README).
 """
 
 from __future__ import annotations
