@@ -58,10 +58,11 @@ STEER_WHEEL = -1.9264886379241943  # rad
 PERIOD = 0.015  # s
 
 
-@pytest.fixture(scope="module")
-def step_map():
+def _plant_step(n_substeps: int = 6):
+    """(f, y0): one 15 ms plant step from the dumped state as a function of the 7 velocity
+    states y = (vx, vy, r, ω_1..4), jitted, with `n_substeps` substeps."""
     f32 = jnp.float32
-    pp = dyn.PlantParams.per22()
+    pp = dyn.PlantParams.per22(n_substeps=n_substeps)
     pp = eqx.tree_at(lambda p: (p.mass, p.mu_road), pp,
                      (jnp.asarray(MASS, f32), jnp.asarray(MU_ROAD, f32)))
     st = dyn.PlantState.initial(0.0, params=pp)
@@ -79,6 +80,11 @@ def step_map():
     return jax.jit(f), y0
 
 
+@pytest.fixture(scope="module")
+def step_map():
+    return _plant_step()
+
+
 def test_reverse_pass_of_the_chattering_step_is_exact(step_map):
     """The plant step's reverse-mode Jacobian at the chattering state is finite and equals the
     central difference of the forward map (h = 1e-4 rad/s; the map's curvature moves the
@@ -90,22 +96,6 @@ def test_reverse_pass_of_the_chattering_step_is_exact(step_map):
     e = jnp.zeros(7, y0.dtype).at[3].set(h)
     fd = (np.asarray(f(y0 + e)) - np.asarray(f(y0 - e))) / (2 * h)
     np.testing.assert_allclose(jac[3, 3], fd[3], rtol=1e-2)
-
-
-def _step_with(n_substeps):
-    f32 = jnp.float32
-    pp = dyn.PlantParams.per22(n_substeps=n_substeps)
-    pp = eqx.tree_at(lambda p: (p.mass, p.mu_road), pp,
-                     (jnp.asarray(MASS, f32), jnp.asarray(MU_ROAD, f32)))
-    st = dyn.PlantState.initial(0.0, params=pp)
-    st = eqx.tree_at(lambda s: (s.ax, s.ay), st,
-                     (jnp.asarray(STATE["ax"], f32), jnp.asarray(STATE["ay"], f32)))
-    inp = dyn.PlantInput(steer=jnp.asarray(STEER_WHEEL, f32), torque=jnp.zeros(4, f32),
-                         brake=jnp.asarray(0.0, f32))
-    y0 = jnp.asarray([STATE["vx"], STATE["vy"], STATE["r"], *STATE["omega"]], f32)
-    s = eqx.tree_at(lambda s: (s.vx, s.vy, s.r, s.omega), st, (y0[0], y0[1], y0[2], y0[3:]))
-    new, _ = jax.jit(lambda s: dyn.step(pp, s, inp, PERIOD))(s)
-    return np.asarray([new.vx, new.vy, new.r, *np.asarray(new.omega)])
 
 
 def test_coasting_step_contracts_and_matches_the_converged_map(step_map):
@@ -122,5 +112,5 @@ def test_coasting_step_contracts_and_matches_the_converged_map(step_map):
     e = jnp.zeros(7, y0.dtype).at[3].set(h)
     fd = (np.asarray(f(y0 + e))[3] - np.asarray(f(y0 - e))[3]) / (2 * h)
     assert abs(fd) < 0.1
-    converged = _step_with(240)
-    np.testing.assert_allclose(y1, converged, atol=2e-3, rtol=0)
+    f240, _ = _plant_step(240)
+    np.testing.assert_allclose(y1, np.asarray(f240(y0)), atol=2e-3, rtol=0)
