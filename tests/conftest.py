@@ -33,7 +33,7 @@ enable_compilation_cache()
 
 
 def pytest_sessionfinish(session, exitstatus):
-    if _OWN_CACHE is not None and not hasattr(session.config, "workerinput"):
+    if _OWN_CACHE is not None:
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
@@ -49,8 +49,8 @@ def _release_compiled_programs():
     """Drop JAX's in-memory compilation caches after each test module, so that one process
     running the whole suite does not keep every module's compiled closed loops alive (the
     default run compiles dozens of large programs; holding all of them grew the process by
-    several GiB). Later modules that need a shape again recompile it or load it from the
-    persistent compilation cache when the CLI tests enabled it."""
+    several GiB). Later modules that need a program again load it from the session's
+    persistent compilation cache (above) when it took over a second to compile."""
     yield
     import gc
 

@@ -3,7 +3,7 @@
 `experiments/fuzz_envelope.py` found a few cases (15 of 89 792 with seed 0; 11 of them with
 v0 = 0, 13 with some wheel on low friction, μ 0.2–0.4) whose states and KPIs are finite but
 whose reverse-mode gradients are NaN. They were first blamed on the differentiable allocator's
-reverse pass. Found instead, on one such case of the current code (from
+reverse pass. Found instead, on one such case, with the plant guard of that time (from
 `envelope.sample(default_rng(5), ...)`: step_steer, v0 = 0, steer −110.38°, μ 0.6476, mass
 ×1.0642, mu_left 0.2453, floored to μ 0.2; of its 64 neighbours at ±1e-4° steer 48 fail):
 
@@ -86,9 +86,10 @@ def step_map():
 
 
 def test_reverse_pass_of_the_chattering_step_is_exact(step_map):
-    """The plant step's reverse-mode Jacobian at the chattering state is finite and equals the
-    central difference of the forward map (h = 1e-4 rad/s; the map's curvature moves the
-    quotient by ~5e-4 relative between h = 1e-4 and 1e-3, float32 rounding by ~1e-5/h·|f|)."""
+    """The plant step's reverse-mode Jacobian at the (formerly) chattering state is finite and
+    equals the central difference of the forward map (h = 1e-4 rad/s; the map's curvature
+    moves the quotient by ~5e-4 relative between h = 1e-4 and 1e-3, float32 rounding by
+    ~1e-5/h·|f|)."""
     f, y0 = step_map
     jac = np.asarray(jax.jit(jax.jacrev(f))(y0))
     assert np.all(np.isfinite(jac))
