@@ -884,11 +884,6 @@ def step(
     def body(st, _):
         return substep(p, st, inputs, steer, h)
 
-    # Each substep is rematerialised in reverse mode: the backward pass recomputes it from its
-    # start state instead of stacking its intermediates over the substeps (same derivative;
-    # measured: reverse-mode compile -25 %, gradient run time -55 %, docs/timings.md).
-    # prevent_cse=False is safe inside scan (jax.checkpoint docs).
-    body = jax.checkpoint(body, prevent_cse=False)
     new, extras = jax.lax.scan(body, state, None, length=p.n_substeps)
     last = jax.tree_util.tree_map(lambda a: a[-1], extras)
 
