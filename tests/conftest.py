@@ -16,7 +16,16 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-from tvsjax._progress import CACHE_ENV, enable_compilation_cache  # noqa: E402
+from tvsjax._progress import (  # noqa: E402
+    CACHE_ENV,
+    apply_xla_cpu_defaults,
+    enable_compilation_cache,
+)
+
+# The CLI's XLA code-generation defaults (`tvsjax._progress.XLA_CPU_DEFAULTS`), so that the suite
+# compiles and runs what the CLI runs; set before the first computation of the session and
+# inherited by subprocesses. TVSJAX_XLA_CPU_DEFAULTS=0 runs the suite with XLA's own defaults.
+apply_xla_cpu_defaults()
 
 # One persistent compilation cache for the whole test session, in a fresh temporary directory
 # (never the user's ~/.cache: a run is hermetic, and its timing does not depend on what an

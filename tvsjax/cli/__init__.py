@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
+    from tvsjax._progress import apply_xla_cpu_defaults
+
+    apply_xla_cpu_defaults()  # before JAX's first computation (XLA reads XLA_FLAGS once)
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.x64:

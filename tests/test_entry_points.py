@@ -1,0 +1,46 @@
+"""Entry-point helpers (`tvsjax._progress`): XLA's CPU code-generation defaults."""
+
+from __future__ import annotations
+
+import os
+
+import jaxlib
+import pytest
+
+from tvsjax import _progress as P
+
+FLAG = P.XLA_CPU_DEFAULTS[0]
+
+
+@pytest.fixture
+def env(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.delenv(P.XLA_ENV, raising=False)
+    monkeypatch.setattr(jaxlib, "__version__", "0.10.2")
+    return monkeypatch
+
+
+def test_flags_added_once_and_kept_with_the_callers(env):
+    env.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert P.apply_xla_cpu_defaults() == P.XLA_CPU_DEFAULTS
+    assert os.environ["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=2 {FLAG}"
+    assert P.apply_xla_cpu_defaults() == ()  # already there: not added twice
+    assert os.environ["XLA_FLAGS"].count(FLAG.split("=")[0]) == 1
+
+
+def test_callers_own_value_wins(env):
+    env.setenv("XLA_FLAGS", FLAG.split("=")[0] + "=true")
+    assert P.apply_xla_cpu_defaults() == ()
+
+
+@pytest.mark.parametrize("off", ["0", "off", "false"])
+def test_switched_off_by_the_environment(env, off):
+    env.setenv(P.XLA_ENV, off)
+    assert P.apply_xla_cpu_defaults() == ()
+
+
+@pytest.mark.parametrize("version", ["0.9.1", "0.11.0", "1.0.0", "dev"])
+def test_other_jaxlib_versions_get_no_flags(env, version):
+    # XLA aborts the process on a flag it does not know: only the measured version gets them
+    env.setattr(jaxlib, "__version__", version)
+    assert P.apply_xla_cpu_defaults() == ()
