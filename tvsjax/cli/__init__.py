@@ -13,6 +13,11 @@ Compilation cache: compiled programs are kept between runs in `~/.cache/tvsjax/j
 `$XDG_CACHE_HOME/tvsjax/jax`), so a repeated job does not compile again; `--no-compile-cache`
 or `TVSJAX_COMPILATION_CACHE=0` switches it off, `TVSJAX_COMPILATION_CACHE=DIR` moves it
 (`tvsjax._progress.enable_compilation_cache`).
+
+XLA code generation: on jaxlib 0.10 `main` adds `--xla_cpu_use_fusion_emitters=false` to
+`XLA_FLAGS` before the first computation (about a third less compile time for the tuning
+gradient on CPU, measured in docs/timings.md); `TVSJAX_XLA_CPU_DEFAULTS=0` leaves XLA's
+defaults, a value the caller put in `XLA_FLAGS` wins (`tvsjax._progress.apply_xla_cpu_defaults`).
 """
 
 from __future__ import annotations
