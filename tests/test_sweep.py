@@ -314,9 +314,10 @@ def test_sharded_equals_unsharded_in_subprocess(reference, tmp_path):
     # Two host devices in a subprocess; the chunks are split over them (one chunk per device,
     # the same single-device program on each), so the table is bit-identical to the
     # single-device table of this process (ChunkRunner docstring: why not a partitioned one).
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
+    # the caller's XLA flags are kept (conftest adds the CLI's code-generation default): the
+    # subprocess must compile with the same flags as this process for bit-identical tables
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     proc = subprocess.run(
         [sys.executable, "-c", SHARDED, json.dumps(_doc(format="csv")), str(tmp_path)],
         env=env,
