@@ -3,7 +3,9 @@
 `compiling(what, batch)` prints one line to stderr, e.g.
 ``compiling closed-loop simulation for batch 1024 (first call; cached afterwards)…``, before the
 first call of a compiled program, so a long first step is not silent. `enable_compilation_cache`
-switches on JAX's persistent compilation cache (the CLI does this by default).
+switches on JAX's persistent compilation cache (the CLI does this by default), and
+`apply_xla_cpu_defaults` sets XLA's CPU code generation to what compiles the closed loop fastest
+(the CLI and the test session do this). Both are for application entry points only.
 """
 
 from __future__ import annotations
@@ -54,8 +56,9 @@ XLA_ENV = "TVSJAX_XLA_CPU_DEFAULTS"
 (`apply_xla_cpu_defaults`)."""
 
 XLA_CPU_DEFAULTS = ("--xla_cpu_use_fusion_emitters=false",)
-"""XLA flags the entry points add on CPU, with jaxlib 0.10 (where they were measured; other
-versions get none, since XLA aborts the process on a flag it does not know). The fused
+"""XLA flags the entry points add, with jaxlib 0.10 (where they were measured; other versions
+get none, since XLA aborts the process on a flag it does not know); they affect only the CPU
+backend. The fused
 elementwise loops of the closed loop are emitted by XLA's classic LLVM emitter instead of the
 newer MLIR fusion emitters: measured on the 2-core development CPU (docs/timings.md) about a
 third less compile time for the tuning gradient and no slower at run time."""
