@@ -16,13 +16,10 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-from tvsjax._progress import (  # noqa: E402
-    CACHE_ENV,
-    apply_xla_cpu_defaults,
-    enable_compilation_cache,
-)
+from tvsjax._progress import CACHE_ENV, enable_compilation_cache  # noqa: E402
+from tvsjax.cli.xla import apply_xla_cpu_defaults  # noqa: E402
 
-# The CLI's XLA code-generation defaults (`tvsjax._progress.XLA_CPU_DEFAULTS`), so that the suite
+# The CLI's XLA code-generation defaults (`tvsjax.cli.xla.XLA_CPU_DEFAULTS`), so that the suite
 # compiles and runs what the CLI runs; set before the first computation of the session and
 # inherited by subprocesses. TVSJAX_XLA_CPU_DEFAULTS=0 runs the suite with XLA's own defaults.
 apply_xla_cpu_defaults()

@@ -1,4 +1,4 @@
-"""Entry-point helpers (`tvsjax._progress`): XLA's CPU code-generation defaults."""
+"""Entry-point helpers (`tvsjax.cli.xla`): XLA's CPU code-generation defaults."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 import jaxlib
 import pytest
 
-from tvsjax import _progress as P
+from tvsjax.cli import xla as P
 
 FLAG = P.XLA_CPU_DEFAULTS[0]
 

@@ -3,9 +3,8 @@
 `compiling(what, batch)` prints one line to stderr, e.g.
 ``compiling closed-loop simulation for batch 1024 (first call; cached afterwards)…``, before the
 first call of a compiled program, so a long first step is not silent. `enable_compilation_cache`
-switches on JAX's persistent compilation cache (the CLI does this by default), and
-`apply_xla_cpu_defaults` sets XLA's CPU code generation to what compiles the closed loop fastest
-(the CLI and the test session do this). Both are for application entry points only.
+switches on JAX's persistent compilation cache (the CLI does this by default) (application
+entry points only; XLA's code-generation defaults are the CLI's, `tvsjax.cli.xla`).
 """
 
 from __future__ import annotations
@@ -50,38 +49,3 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
 
-
-XLA_ENV = "TVSJAX_XLA_CPU_DEFAULTS"
-"""Environment variable: "0"/"off" leaves XLA's CPU code generation at its defaults
-(`apply_xla_cpu_defaults`)."""
-
-XLA_CPU_DEFAULTS = ("--xla_cpu_use_fusion_emitters=false",)
-"""XLA flags the entry points add, with jaxlib 0.10 (where they were measured; other versions
-get none, since XLA aborts the process on a flag it does not know); they affect only the CPU
-backend. The fused
-elementwise loops of the closed loop are emitted by XLA's classic LLVM emitter instead of the
-newer MLIR fusion emitters: measured on the 2-core development CPU (docs/timings.md) about a
-third less compile time for the tuning gradient and no slower at run time."""
-
-
-def apply_xla_cpu_defaults() -> tuple[str, ...]:
-    """Add `XLA_CPU_DEFAULTS` to the `XLA_FLAGS` environment variable (application entry points
-    only, before JAX's first computation: XLA reads the variable once, when the backend starts).
-    Skipped when `XLA_ENV` is "0"/"off", when jaxlib is not 0.10.x, or for a flag the caller
-    already set in `XLA_FLAGS`. Returns the flags added."""
-    env = os.environ.get(XLA_ENV, "")
-    if env.strip().lower() in ("0", "off", "false", "no"):
-        return ()
-    try:
-        import jaxlib
-
-        version = tuple(int(x) for x in jaxlib.__version__.split(".")[:2])
-    except (ImportError, ValueError):
-        return ()
-    if version != (0, 10):
-        return ()
-    current = os.environ.get("XLA_FLAGS", "")
-    added = tuple(f for f in XLA_CPU_DEFAULTS if f.split("=")[0] not in current)
-    if added:
-        os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
-    return added

@@ -17,7 +17,7 @@ or `TVSJAX_COMPILATION_CACHE=0` switches it off, `TVSJAX_COMPILATION_CACHE=DIR` 
 XLA code generation: on jaxlib 0.10 `main` adds `--xla_cpu_use_fusion_emitters=false` to
 `XLA_FLAGS` before the first computation (about a third less compile time for the tuning
 gradient on CPU, measured in docs/timings.md); `TVSJAX_XLA_CPU_DEFAULTS=0` leaves XLA's
-defaults, a value the caller put in `XLA_FLAGS` wins (`tvsjax._progress.apply_xla_cpu_defaults`).
+defaults, a value the caller put in `XLA_FLAGS` wins (`tvsjax.cli.xla.apply_xla_cpu_defaults`).
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    from tvsjax._progress import apply_xla_cpu_defaults
+    from tvsjax.cli.xla import apply_xla_cpu_defaults
 
     apply_xla_cpu_defaults()  # before JAX's first computation (XLA reads XLA_FLAGS once)
     parser = build_parser()
