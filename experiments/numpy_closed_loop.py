@@ -276,7 +276,8 @@ class NumpyClosedLoop:
         self.ctire = mod.NumpyTireModel(t, dt)
         self.r_peak = self.ctire.resultant(self.cp["k_limit"])
         dp = first(scenarios.driver)
-        self.dp = {k: g(getattr(dp, k)) for k in ("kp", "ki", "brake_pressure_max", "wheelbase")}
+        self.dp = {k: g(getattr(dp, k)) for k in ("kp", "ki", "gain_speed", "gain_floor",
+                                                    "brake_pressure_max", "wheelbase")}
         self.dp_ratio = g(dp.steering.slope) * dt.type(25.4) * g(dp.steering.coef)[2]
         m = scenarios.manoeuvre
         self.man = {k: g(getattr(m, k)) for k in vars(m)}
@@ -291,7 +292,8 @@ class NumpyClosedLoop:
         speed = np.hypot(st["vx"], st["vy"])
         v_target = _interp_rows(tt, m["speed_t"], m["speed_v"])
         err = v_target - speed
-        d_raw = dp["kp"] * err + dp["ki"] * ds["speed_integral"]
+        sched = np.clip(np.abs(speed) / dp["gain_speed"], dp["gain_floor"], 1.0)
+        d_raw = sched * (dp["kp"] * err + dp["ki"] * ds["speed_integral"])
         sat = ((d_raw >= 1.0) & (err > 0)) | ((d_raw <= -1.0) & (err < 0))
         integral = ds["speed_integral"] + np.where(sat, 0.0, err * dt.type(self.period))
         d_pi = np.clip(d_raw, -1.0, 1.0)

@@ -188,6 +188,29 @@ def test_closed_loop_envelope_gradients(cases):
     assert not _report(cases, flags), _report(cases, flags)
 
 
+def test_walking_speed_hold_settles_instead_of_limit_cycling():
+    """Issue 12's fuzz case 72136 (seed 0 of 1e5): a step steer holding 0.22 m/s. PER's pedal
+    is a power demand, so an unscheduled speed PI has a loop gain dt·kp·P_batt/(m·v) ≈ 5.5 per
+    period there (> 2: a period-2 limit cycle whose derivative overflowed float32); the
+    driver's low-speed gain schedule (`tvsjax.driver` docstring) brings it to ≈ 0.4. Scenarios
+    4–7 switch the schedule off (`gain_floor` = 1) as the control: their pedal must still flip
+    sign in most periods, else this test no longer exercises the cause."""
+    row = {"kind": 0, "v0": 0.2199748041726013, "steer_deg": 1.9245708492584725,  # step_steer
+           "mu": 0.49729479655452946, "mass_scale": 0.8725617805657219,
+           "pedal": 0.3913980645841577, "mu_left": 1.0, "t_event": 0.2896213037084928,
+           "seed": 289370858}  # fmt: skip
+    sc = env.build([row] * N_CASES, DURATION)
+    off = jnp.arange(N_CASES) >= N_CASES // 2
+    sc = eqx.tree_at(lambda s: s.driver.gain_floor, sc, jnp.where(off, 1.0, sc.driver.gain_floor))
+    res = sim.simulate_batch(sc, sim.SimConfig(duration=DURATION))
+    pedal = np.asarray(res.trace.pedal)
+    assert np.all(np.isfinite(pedal))
+    flips = np.sum(np.sign(pedal[:, 1:]) * np.sign(pedal[:, :-1]) < 0, axis=1)
+    n = pedal.shape[1]
+    assert np.all(flips[~np.asarray(off)] <= 2), flips
+    assert np.all(flips[np.asarray(off)] > n // 4), flips  # the control still limit-cycles
+
+
 def test_envelope_cases_reproduce_from_their_row():
     """A case row alone rebuilds its scenario (what the fuzz reports print)."""
     rows = env.sample(np.random.default_rng(5), 3)

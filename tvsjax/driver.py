@@ -4,6 +4,18 @@
   with the manoeuvre's pedal override (`Manoeuvre.pedal_w` = 1 fixes the pedal). Mechanical
   brakes act below d = −0.5 (TVS_SPEC 5): brake-line pressure rises linearly from 0 at
   d = −0.5 to `brake_pressure_max` at d = −1.
+- Low-speed gain schedule: the PI's output is scaled by s(v) = clip(|v|/`gain_speed`,
+  `gain_floor`, 1). PER's pedal is a power demand (TVS_SPEC 7: the power row's upper bound is
+  d·P_batt), so a small positive pedal drives with a force ≈ d·P_batt/v, and one controller
+  period of the proportional term changes the speed error by the factor 1 − g with the loop
+  gain g = dt·kp·P_batt/(m·v): 1.2 m/s / v for PER22 (dt 15 ms, kp 0.4, 60 kW, 296 kg). Below
+  0.6 m/s g > 2 and an unscheduled speed hold limit-cycles (the pedal alternates sign every
+  period, coasting on the negative side) with a derivative that grows ×2–10 per period
+  (issue 12's fuzz case 72136, a 0.22 m/s hold). With the schedule, g is constant
+  (dt·kp·P_batt/(m·gain_speed) ≈ 0.4) from `gain_speed` (3 m/s) down to
+  `gain_floor`·`gain_speed` (0.15 m/s); at standstill the factor is `gain_floor`, so a launch
+  still gets a pedal (at walking speed even a pedal of 0.02 asks for more torque than the
+  motors give). Above `gain_speed` the driver is unchanged. [ASSUMED: a driver-model choice]
 - Steering: the manoeuvre's steering-wheel-angle profile, or (`Manoeuvre.path_w` = 1) pure
   pursuit on the manoeuvre's path: look ahead l_d = max(l_min, t_la·V) along the path from
   the nearest point (searched in a window ahead of the last one, so multi-lap paths work),
@@ -31,13 +43,20 @@ def _f(x: ArrayLike) -> Array:
 
 
 class DriverParams(eqx.Module):
-    """The driver model's parameters [ASSUMED]; units and ranges on the fields. `steering`:
-    the rack fit it uses for the steering ratio."""
+    """The driver model's parameters [ASSUMED]; units and ranges on the fields (the low-speed
+    gain schedule `gain_speed`, `gain_floor`: module docstring). `steering`: the rack fit it
+    uses for the steering ratio."""
 
     kp: Array = param(0.4, "1/(m/s)", lo=0.0, lo_open=False, plausible=(0.0, 20.0),
                       doc="speed PI: pedal per m/s of speed error", source="ASSUMED")
     ki: Array = param(0.4, "1/m", lo=0.0, lo_open=False, plausible=(0.0, 20.0),
                       doc="speed PI: pedal per metre of integrated speed error", source="ASSUMED")
+    gain_speed: Array = param(3.0, "m/s", lo=0.0, plausible=(0.5, 30.0),
+                              doc="speed PI: below this speed its output scales with speed",
+                              source="ASSUMED")
+    gain_floor: Array = param(0.05, "-", lo=0.0, hi=1.0, lo_open=False,
+                              doc="speed PI: smallest factor of the low-speed gain schedule",
+                              source="ASSUMED")
     brake_pressure_max: Array = param(8.0, "MPa", lo=0.0, plausible=(0.5, 30.0),
                                       doc="line pressure at full brake pedal", source="ASSUMED")
     wheelbase: Array = param(0.7922471 + 0.7828529, "m", lo=0.0, plausible=(0.5, 5.0),
@@ -99,7 +118,8 @@ def step(
     """One driver update at time t [s] from the car's pose and speed; `dt` is the period."""
     v_target = _man.target_speed_at(m, t)
     err = v_target - speed
-    d_raw = dp.kp * err + dp.ki * ds.speed_integral
+    sched = jnp.clip(jnp.abs(speed) / dp.gain_speed, dp.gain_floor, 1.0)  # module docstring
+    d_raw = sched * (dp.kp * err + dp.ki * ds.speed_integral)
     saturated = ((d_raw >= 1.0) & (err > 0)) | ((d_raw <= -1.0) & (err < 0))
     integral = ds.speed_integral + jnp.where(saturated, 0.0, err * dt)
     d_pi = jnp.clip(d_raw, -1.0, 1.0)

@@ -95,6 +95,8 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     # driver (driver.DriverParams)
     "driver.kp": (0.0, _INF, True),
     "driver.ki": (0.0, _INF, True),
+    "driver.gain_speed": (0.0, _INF, False),
+    "driver.gain_floor": (0.0, 1.0, True),
     "driver.brake_pressure_max": (0.0, _INF, True),
     "driver.wheelbase": (0.0, _INF, False),
     # manoeuvre (manoeuvres.make validates these eagerly; here they are checked again because
