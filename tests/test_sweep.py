@@ -23,6 +23,7 @@ import pytest
 
 from tvsjax import sweep
 from tvsjax._errors import UserError
+from tvsjax._progress import CACHE_ENV
 from tvsjax.cli import main
 from tvsjax.rundir import RunDirExists
 
@@ -338,7 +339,13 @@ def test_ray_backend_equals_local(spec, reference, tmp_path):
         warnings.simplefilter("ignore")  # fork warnings from JAX, Ray's own deprecations
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        be = sweep.RayBackend(workers=2, num_cpus=1, cache_dir=str(tmp_path / "jax_cache"))
+        # the actors use this test process's compilation cache (tests/conftest.py), so they
+        # load the chunk program that `runner` compiled instead of compiling it twice more;
+        # the same program either way (XLA compiles deterministically), only not its compile
+        cache = os.environ.get(CACHE_ENV, "")
+        if cache.strip().lower() in ("", "0", "off", "false", "no"):  # the caller's switch
+            cache = str(tmp_path / "jax_cache")
+        be = sweep.RayBackend(workers=2, num_cpus=1, cache_dir=cache)
         res = sweep.run_sweep(spec, tmp_path / "ray", backend=be, progress=False, figures=False)
         assert ray.is_initialized()  # the backend leaves a Ray it did not start running
     finally:
