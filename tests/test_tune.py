@@ -131,16 +131,33 @@ def test_resume_refuses_another_jobs_checkpoint(uninterrupted, tmp_path):
         tune.run(small_spec(seed=4), tmp_path, progress=False, resume=True)
 
 
-def test_loss_gradient_matches_finite_differences(x64):
-    spec = small_spec()
+def test_default_job_gradient_matches_finite_differences_and_reaches_every_group(x64):
+    """The tuning loss's reverse-mode gradient on the default job's own binding scenarios (high
+    steer; low grip) with the smooth yaw saturation it trains with (`tune.sharpness_start`),
+    shortened to 1.5 s: (1) every default group gets a non-zero gradient; (2) it matches a
+    float64 central difference of the loss along a random direction (relative 1e-4; measured
+    8e-9 at h = 1e-5). One program for both checks (they were two float32/float64 tests on
+    different jobs, ~70 s of compilation each)."""
+    doc = tomllib.loads(tune.DEFAULT_TOML)
+    doc["simulation"]["duration"] = 1.5
+    for part in ("train", "heldout"):
+        for t in doc[part]:
+            t["duration"] = 1.5
+    spec = tune.parse_spec(doc)
     job = tune._config.build_job(spec.train)
-    f = tune.make_loss(spec, job.sim_config)
+    f = tune.make_loss(spec, job.sim_config, sharpness=spec.tune["sharpness_start"])
     cp0 = jax.tree.map(lambda a: a[0], job.scenarios.controller)
     theta = tune.init_theta(spec.names, cp0)
-    theta = {k: v + 0.05 for k, v in theta.items()}  # away from PER's point
-    sc = tune._take(job.scenarios, [0, 2])
-    w = jnp.ones(2)
+    names = job.names
+    pick = [names.index(n) for n in names if "16" in n or "lowgrip" in n][:2]
+    assert len(pick) == 2, names
+    sc, w = tune._take(job.scenarios, pick), jnp.ones(len(pick))
     (loss, _), g = f(theta, sc, w)
+    assert np.isfinite(float(loss))
+    for group, on in spec.groups.items():
+        if on:
+            norm = sum(float(jnp.sum(jnp.abs(g[n]))) for n in tune.GROUPS[group])
+            assert np.isfinite(norm) and norm > 1e-6, group
     rng = np.random.default_rng(0)
     direction = {k: jnp.asarray(rng.normal(size=np.shape(v))) for k, v in theta.items()}
     h = 1e-5
@@ -148,7 +165,6 @@ def test_loss_gradient_matches_finite_differences(x64):
     minus = {k: theta[k] - h * direction[k] for k in theta}
     fd = (f(plus, sc, w)[0][0] - f(minus, sc, w)[0][0]) / (2 * h)
     ad = sum(float(jnp.sum(g[k] * direction[k])) for k in theta)
-    assert np.isfinite(float(loss))
     assert ad == pytest.approx(float(fd), rel=1e-4, abs=1e-8)
 
 
@@ -219,29 +235,6 @@ def test_targets_do_not_move_with_the_tuned_parameters():
     lin = float(tr.delta[-1]) * v / (1.575 + w["target_understeer"] * v * v)
     cap = w["target_ay"] * float(jnp.mean(sc.plant.mu_road)) / v
     assert float(a[-1]) == pytest.approx(np.clip(lin, -cap, cap), rel=1e-3)
-
-
-def test_every_default_group_has_a_gradient():
-    # The default job's groups get a non-zero gradient on its own binding scenarios (high
-    # steer; low grip) with the smooth yaw saturation it trains with (tune.sharpness_start);
-    # shortened to 1.5 s to stay cheap.
-    doc = tomllib.loads(tune.DEFAULT_TOML)
-    doc["simulation"]["duration"] = 1.5
-    for part in ("train", "heldout"):
-        for t in doc[part]:
-            t["duration"] = 1.5
-    spec = tune.parse_spec(doc)
-    job = tune._config.build_job(spec.train)
-    f = tune.make_loss(spec, job.sim_config, sharpness=spec.tune["sharpness_start"])
-    cp0 = jax.tree.map(lambda a: a[0], job.scenarios.controller)
-    theta = tune.init_theta(spec.names, cp0)
-    names = job.names
-    pick = [names.index(n) for n in names if "16" in n or "lowgrip" in n][:2]
-    (_, _), g = f(theta, tune._take(job.scenarios, pick), jnp.ones(len(pick)))
-    for group, on in spec.groups.items():
-        if on:
-            norm = sum(float(jnp.sum(jnp.abs(g[n]))) for n in tune.GROUPS[group])
-            assert np.isfinite(norm) and norm > 1e-6, group
 
 
 def test_library_messages_speak_run_directories_not_flags(tmp_path):
