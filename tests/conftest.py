@@ -32,12 +32,17 @@ apply_xla_cpu_defaults()
 # function, or in a subprocess -- is then loaded instead of compiled. Each pytest-xdist worker
 # makes its own (it inherits the controller's variables, `_OWNED` tells it the directory is not
 # the caller's): JAX writes cache entries in place, so a worker could read another's half-written
-# entry. TVSJAX_COMPILATION_CACHE set by the caller wins ("0" switches the cache off).
+# entry. TVSJAX_COMPILATION_CACHE set by the caller wins ("0" switches the cache off; a
+# directory gets one subdirectory per worker).
 _OWNED = "TVSJAX_TEST_OWN_CACHE"
 _OWN_CACHE = None
 if CACHE_ENV not in os.environ or os.environ.get(_OWNED) == os.environ[CACHE_ENV]:
     _OWN_CACHE = tempfile.mkdtemp(prefix="tvsjax-test-jax-cache-")
     os.environ[CACHE_ENV] = os.environ[_OWNED] = _OWN_CACHE
+elif os.environ.get("PYTEST_XDIST_WORKER") and os.environ[CACHE_ENV].strip().lower() not in (
+    "", "0", "off", "false", "no"
+):  # the caller's directory: one subdirectory per worker (gw0, gw1, ...), kept between runs
+    os.environ[CACHE_ENV] = os.path.join(os.environ[CACHE_ENV], os.environ["PYTEST_XDIST_WORKER"])
 enable_compilation_cache()
 
 MAX_WORKERS = 4
@@ -45,6 +50,7 @@ MAX_WORKERS = 4
 core, so the suite scales with cores, but each worker peaks at ~3.5 GiB."""
 
 
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook; absent with -p no:xdist
 def pytest_xdist_auto_num_workers(config):
     """`-n auto`: one worker per core this process may use, at most `MAX_WORKERS`."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -77,18 +83,49 @@ def _release_compiled_programs():
     gc.collect()
 
 
+SAME_WORKER = {
+    "test_report.py": "test_cli_simulate.py",  # the simulate runs' shapes (2 scenarios, 2 s)
+    "test_experiments.py": "test_cli_simulate.py",
+    "test_fuzz.py": "test_standstill.py",  # the closed loop at 8 scenarios x 3 s
+    "test_validity.py": "test_standstill.py",
+}
+"""Test modules built to reuse another module's compiled programs (their docstrings say
+which), run by the same pytest-xdist worker as that module, whose compilation cache has them."""
+
 LONGEST_FIRST = (
     "test_tune.py", "test_bench_smoke.py", "test_simulate.py", "test_sweep.py",
-    "test_dynamics.py", "test_allocator.py", "test_fuzz.py", "test_slipmin_mode.py",
-    "test_report.py", "test_experiments.py", "test_cli_simulate.py", "test_controller.py",
-    "test_standstill.py", "test_standstill_gradients.py",
+    "test_cli_simulate.py", "test_dynamics.py", "test_standstill.py", "test_allocator.py",
+    "test_slipmin_mode.py", "test_controller.py", "test_standstill_gradients.py",
 )  # fmt: skip
-"""Test modules that take longest (compilation, measured by module in docs/timings.md), in
-that order; the others follow in collection order. pytest-xdist hands whole files to the
-workers in collection order, one at a time as they finish, so the longest ones must start
-first, or one of them starting last keeps a worker busy after the other has finished."""
+"""Test modules (or `SAME_WORKER` groups, by their first module) that take longest (mostly
+compilation; docs/timings.md), in that order; the others follow in collection order.
+pytest-xdist hands the files to the workers in collection order, one at a time as they finish,
+so the longest ones must start first, or one of them starting last keeps a worker busy after
+the other has finished."""
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps the rest
+
+    def key(item):
+        name = item.path.name
+        return rank.get(SAME_WORKER.get(name, name), len(rank))
+
+    items.sort(key=key)  # stable: a module's tests keep their order, the rest theirs
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook; absent with -p no:xdist
+def pytest_xdist_make_scheduler(config, log):
+    """`--dist loadfile` (pyproject addopts) with the `SAME_WORKER` groups as one unit."""
+    if config.getoption("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class _Scheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid):
+            path = super()._split_scope(nodeid)
+            head, _, name = path.rpartition("/")
+            lead = SAME_WORKER.get(name)
+            return f"{head}/{lead}" if lead else path
+
+    return _Scheduling(config, log)
