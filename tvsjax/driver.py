@@ -14,12 +14,11 @@
   (issue 12's fuzz case 72136, a 0.22 m/s hold). With the schedule, g is constant
   (dt·kp·P_batt/(m·gain_speed) ≈ 0.4) from `gain_speed` (3 m/s) down to
   `gain_floor`·`gain_speed` (3 cm/s), and below that g = 1.2 m/s·`gain_floor`/v, under 1 down
-  to 1.2 cm/s. At standstill the factor is `gain_floor`, so a launch still gets a pedal (the
-  power demand d·P_batt over a nearly stopped motor asks for more than the motors' torque: a
-  launch towards 10 m/s gets their full torque). A floor of 0.05
-  was tried first: a 1 cm/s hold (fuzz case 83868) then had g ≈ 6 and a gradient of 5e29
-  (1e-6 with 0.01). Above `gain_speed` the driver is unchanged. [ASSUMED: a driver-model
-  choice]
+  to 1.2 cm/s. At standstill the factor is `gain_floor`, so a launch still gets a pedal (by
+  the same 1/v, a small power demand d·P_batt over a nearly stopped motor already exceeds its
+  torque limit). A floor of 0.05 was tried first: a 1 cm/s hold (fuzz case 83868) then had
+  g ≈ 6 and a gradient of 5e29 (1e-6 with 0.01). Above `gain_speed` the driver is unchanged.
+  [ASSUMED: a driver-model choice]
 - Steering: the manoeuvre's steering-wheel-angle profile, or (`Manoeuvre.path_w` = 1) pure
   pursuit on the manoeuvre's path: look ahead l_d = max(l_min, t_la·V) along the path from
   the nearest point (searched in a window ahead of the last one, so multi-lap paths work),
