@@ -16,7 +16,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-from tvsjax._progress import CACHE_ENV, enable_compilation_cache  # noqa: E402
+from tvsjax._progress import CACHE_ENV, cache_switched_off, enable_compilation_cache  # noqa: E402
 from tvsjax.cli.xla import apply_xla_cpu_defaults  # noqa: E402
 
 # The CLI's XLA code-generation defaults (`tvsjax.cli.xla.XLA_CPU_DEFAULTS`), so that the suite
@@ -39,9 +39,8 @@ _OWN_CACHE = None
 if CACHE_ENV not in os.environ or os.environ.get(_OWNED) == os.environ[CACHE_ENV]:
     _OWN_CACHE = tempfile.mkdtemp(prefix="tvsjax-test-jax-cache-")
     os.environ[CACHE_ENV] = os.environ[_OWNED] = _OWN_CACHE
-elif os.environ.get("PYTEST_XDIST_WORKER") and os.environ[CACHE_ENV].strip().lower() not in (
-    "", "0", "off", "false", "no"
-):  # the caller's directory: one subdirectory per worker (gw0, gw1, ...), kept between runs
+elif os.environ.get("PYTEST_XDIST_WORKER") and not cache_switched_off(os.environ[CACHE_ENV]):
+    # the caller's directory: one subdirectory per worker (gw0, gw1, ...), kept between runs
     os.environ[CACHE_ENV] = os.path.join(os.environ[CACHE_ENV], os.environ["PYTEST_XDIST_WORKER"])
 enable_compilation_cache()
 

@@ -23,7 +23,7 @@ import pytest
 
 from tvsjax import sweep
 from tvsjax._errors import UserError
-from tvsjax._progress import CACHE_ENV
+from tvsjax._progress import CACHE_ENV, cache_switched_off
 from tvsjax.cli import main
 from tvsjax.rundir import RunDirExists
 
@@ -343,7 +343,7 @@ def test_ray_backend_equals_local(spec, reference, tmp_path):
         # load the chunk program that `runner` compiled instead of compiling it twice more;
         # the same program either way (XLA compiles deterministically), only not its compile
         cache = os.environ.get(CACHE_ENV, "")
-        if cache.strip().lower() in ("", "0", "off", "false", "no"):  # the caller's switch
+        if cache_switched_off(cache):  # the caller switched the cache off
             cache = str(tmp_path / "jax_cache")
         be = sweep.RayBackend(workers=2, num_cpus=1, cache_dir=cache)
         res = sweep.run_sweep(spec, tmp_path / "ray", backend=be, progress=False, figures=False)

@@ -3,8 +3,8 @@
 `compiling(what, batch)` prints one line to stderr, e.g.
 ``compiling closed-loop simulation for batch 1024 (first call; cached afterwards)…``, before the
 first call of a compiled program, so a long first step is not silent. `enable_compilation_cache`
-switches on JAX's persistent compilation cache (the CLI does this by default) (application
-entry points only; XLA's code-generation defaults are the CLI's, `tvsjax.cli.xla`).
+switches on JAX's persistent compilation cache (application entry points only; the CLI does
+this by default; XLA's code-generation defaults are the CLI's, `tvsjax.cli.xla`).
 """
 
 from __future__ import annotations
@@ -15,6 +15,11 @@ import sys
 CACHE_ENV = "TVSJAX_COMPILATION_CACHE"
 """Environment variable: a directory for the persistent compilation cache, or "0"/"off" to
 switch it off (default: `default_cache_dir()`)."""
+
+
+def cache_switched_off(value: str) -> bool:
+    """Whether a `CACHE_ENV` value switches the cache off: "", "0", "off", "false", "no"."""
+    return value.strip().lower() in ("", "0", "off", "false", "no")
 
 
 def compiling(what: str, batch: int | None = None, *, stream=None, enabled: bool = True) -> None:
@@ -39,7 +44,7 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     JAX's global configuration); programs compiling in under a second are not cached."""
     if path is None:
         env = os.environ.get(CACHE_ENV)
-        if env is not None and env.strip().lower() in ("", "0", "off", "false", "no"):
+        if env is not None and cache_switched_off(env):
             return None
         path = env or default_cache_dir()
     import jax
@@ -48,4 +53,3 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
-
