@@ -87,13 +87,17 @@ def step_map():
 
 def test_reverse_pass_of_the_chattering_step_is_exact(step_map):
     """The plant step's reverse-mode Jacobian at the (formerly) chattering state is finite and
-    equals the central difference of the forward map (h = 1e-4 rad/s; the map's curvature
-    moves the quotient by ~5e-4 relative between h = 1e-4 and 1e-3, float32 rounding by
-    ~1e-5/h·|f|)."""
+    equals the central difference of the forward map, h = 1e-3 rad/s. Why that h: ω_FL⁺ ≈ 0.5
+    rad/s, whose float32 spacing is 6e-8, so one unit in the last place of either evaluation
+    moves the quotient by 6e-8/(2h) = 1.6 % of ∂ω⁺/∂ω ≈ 0.0091 at h = 1e-4 (more than the 1 %
+    tolerance: the check then passed or failed with the machine code, e.g. XLA's LLVM
+    optimisation level 3 vs 0 or 2 gave quotients one such unit apart) and 0.16 % at 1e-3;
+    the map's curvature moves the quotient by < 0.4 % up to h = 3e-3 (4 % at 1e-2). Measured
+    at levels 0 and 3: AD 0.0090999, quotient at 1e-3 0.0091046 / 0.0090897."""
     f, y0 = step_map
     jac = np.asarray(jax.jit(jax.jacrev(f))(y0))
     assert np.all(np.isfinite(jac))
-    h = 1e-4
+    h = 1e-3
     e = jnp.zeros(7, y0.dtype).at[3].set(h)
     fd = (np.asarray(f(y0 + e)) - np.asarray(f(y0 - e))) / (2 * h)
     np.testing.assert_allclose(jac[3, 3], fd[3], rtol=1e-2)
