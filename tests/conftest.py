@@ -20,8 +20,9 @@ from tvsjax._progress import CACHE_ENV, cache_switched_off, enable_compilation_c
 from tvsjax.cli.xla import apply_xla_cpu_defaults  # noqa: E402
 
 # The CLI's XLA code-generation defaults (`tvsjax.cli.xla.XLA_CPU_DEFAULTS`), so that the suite
-# compiles with the CLI's XLA settings (but for the optimisation level below); set before the first computation of the session and
-# inherited by subprocesses. TVSJAX_XLA_CPU_DEFAULTS=0 runs the suite with XLA's own defaults.
+# compiles with the CLI's XLA settings (but for the optimisation level below); set before the
+# first computation of the session and inherited by subprocesses. TVSJAX_XLA_CPU_DEFAULTS=0
+# runs the suite with XLA's own defaults.
 apply_xla_cpu_defaults()
 
 # Test session only (never the CLI): LLVM optimisation level 0 in XLA's CPU backend. The suite's
@@ -29,10 +30,10 @@ apply_xla_cpu_defaults()
 # Measured on the 2-core development VM, whole default suite one run after the other: level 3
 # (XLA's default) 903 s wall / 1703 s CPU, level 0 598 s / 1104 s; 602 passed at both. The
 # machine code is slower (the suite's shapes are small) and may round differently at the ulp
-# level (seen: the step map below one float32 ulp apart), so every tolerance here must hold at either level:
-# tests/test_standstill_gradients.py's central difference did not (one ulp was 1.6 % of its
-# quotient) and was fixed. Inherited by subprocesses. TVSJAX_TEST_XLA_OPT_LEVEL=3 runs the
-# suite with the CLI's machine code.
+# level (seen: tests/test_standstill_gradients.py's step map one float32 ulp apart), so every
+# tolerance here must hold at either level; that file's central difference did not (one ulp
+# was 1.6 % of its quotient) and was fixed. Inherited by subprocesses.
+# TVSJAX_TEST_XLA_OPT_LEVEL=3 runs the suite with the CLI's machine code.
 _OPT = "--xla_backend_optimization_level"
 if _OPT not in os.environ.get("XLA_FLAGS", ""):
     _level = os.environ.get("TVSJAX_TEST_XLA_OPT_LEVEL", "0")
