@@ -12,6 +12,7 @@ case, else the largest |gradient| and largest KPIs) with their case rows, so tha
 
     python3 experiments/fuzz_envelope.py --n 100000 --chunk 256 --out runs/fuzz
     python3 experiments/fuzz_envelope.py --smoke --out /tmp/fuzz      # 16 cases, 0.6 s runs
+    python3 experiments/fuzz_envelope.py --controller tvsjax --out runs/fuzz_tv  # tuner's start
 
 Progress (chunk, cumulative counts) is printed and summary.json is rewritten (atomically)
 after every chunk, so a campaign stopped by `--max-seconds` or killed reports the cases it
@@ -32,6 +33,7 @@ import numpy as np
 from tvsjax import envelope as env
 from tvsjax import simulate as sim
 from tvsjax._io import write_json
+from tvsjax.controller import PRESETS
 
 
 def _row(case) -> dict:
@@ -61,10 +63,11 @@ def _log(msg: str) -> None:
 
 
 def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_log,
-        max_seconds: float | None = None, on_chunk=None) -> dict:
+        max_seconds: float | None = None, on_chunk=None, controller: str = "per22") -> dict:
     """Run the campaign; stops early (at a chunk boundary) after `max_seconds`. `on_chunk`
     gets the summary so far after every chunk (the script writes it, so a killed or
-    time-limited campaign still leaves its counts)."""
+    time-limited campaign still leaves its counts). `controller`: the preset every case runs
+    (`controller.PRESETS`)."""
     rng = np.random.default_rng(seed)
     cases = env.sample(rng, n)
     evaluate = env.make_evaluator(sim.SimConfig(duration=duration))
@@ -88,12 +91,12 @@ def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_lo
 
     starts = list(range(0, n, chunk))
     part, m = padded(0)
-    pending = evaluate(env.build(part, duration))  # dispatched asynchronously
+    pending = evaluate(env.build(part, duration, controller))  # dispatched asynchronously
     for j, start in enumerate(starts):
         res, grads = pending
         if j + 1 < len(starts):  # build (host) and dispatch the next chunk while this one runs
             nxt = padded(starts[j + 1])
-            pending = evaluate(env.build(nxt[0], duration))
+            pending = evaluate(env.build(nxt[0], duration, controller))
         res = jax.tree.map(lambda a, m=m: np.asarray(a)[:m], res)
         grads = {k: np.asarray(v)[:m] for k, v in grads.items()}
         if t_first is None:
@@ -148,6 +151,7 @@ def _summary(v: dict, t0: float) -> dict:
         "chunk": chunk,
         "duration_s": duration,
         "seed": seed,
+        "controller": v["controller"],
         "envelope": {k: list(v) for k, v in env.ENVELOPE.items()},
         "kinds": list(env.KINDS),
         "grad_leaves": list(env.GRAD_LEAVES),
@@ -169,8 +173,8 @@ def _summary(v: dict, t0: float) -> dict:
             for k, top in top_kpi.items()
         },
         "timing_s": {"total": wall, "first_chunk_incl_compile": t_first},
-        "reproduce": "envelope.build([case], duration_s) with the case row (kind by name "
-        "-> index in kinds), then envelope.make_evaluator(SimConfig(duration=duration_s))",
+        "reproduce": "envelope.build([case], duration_s, controller) with the case row (kind by "
+        "name -> index in kinds), then envelope.make_evaluator(SimConfig(duration=duration_s))",
         "machine": {"cpus": os.cpu_count(), "jax": jax.__version__,
                     "backend": jax.default_backend()},
     }
@@ -184,6 +188,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, required=True, help="directory for summary.json")
     ap.add_argument("--smoke", action="store_true", help="16 cases, chunk 8, 0.6 s")
+    ap.add_argument("--controller", default="per22", choices=sorted(PRESETS),
+                    help="controller preset every case runs (default per22)")
     ap.add_argument("--max-seconds", type=float, help="stop after this wall time (at a chunk "
                     "boundary); summary.json then reports the cases actually run")
     a = ap.parse_args(argv)
@@ -202,7 +208,8 @@ def main(argv=None) -> int:
     def save(summary):
         write_json(a.out / "summary.json", {**summary, **extra})
 
-    summary = run(a.n, a.chunk, a.duration, a.seed, max_seconds=a.max_seconds, on_chunk=save)
+    summary = run(a.n, a.chunk, a.duration, a.seed, max_seconds=a.max_seconds, on_chunk=save,
+                  controller=a.controller)
     nf = summary["non_finite"]
     print(
         f"wrote {a.out / 'summary.json'}: {summary['n_cases']} cases, non-finite states "

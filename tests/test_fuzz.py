@@ -32,6 +32,7 @@ from hypothesis import strategies as st
 from tvsjax import dynamics as dyn
 from tvsjax import envelope as env
 from tvsjax import simulate as sim
+from tvsjax.controller import ControllerParams
 
 N_CASES = 8  # = the standstill test's batch
 DURATION = 3.0  # = the standstill test's SimConfig
@@ -219,3 +220,18 @@ def test_envelope_cases_reproduce_from_their_row():
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x)[1], np.asarray(y)[0])
     assert math.isclose(float(a.plant.mass[1]), rows[1]["mass_scale"] * 296.0, rel_tol=1e-6)
+
+
+def test_envelope_cases_run_a_named_controller_preset():
+    """`envelope.build(..., controller=NAME)` puts `ControllerParams.preset(NAME)` in every case
+    (the campaign's `--controller`); the default stays PER22's; an unknown name is refused."""
+    rows = env.sample(np.random.default_rng(5), 2)
+    per22, tv = env.build(rows, 2.0), env.build(rows, 2.0, "tvsjax")
+    ref = ControllerParams.preset("tvsjax")
+    assert (tv.controller.power_row, tv.controller.power_speed) == (ref.power_row,
+                                                                     ref.power_speed)
+    assert per22.controller.power_speed == ControllerParams.per22().power_speed == "measured"
+    assert tv.controller.power_speed == "free_rolling"
+    np.testing.assert_array_equal(np.asarray(tv.controller.p_gain), [ref.p_gain] * 2)
+    with pytest.raises(ValueError, match="unknown controller preset 'warp'"):
+        env.build(rows, 2.0, "warp")

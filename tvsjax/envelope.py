@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tvsjax import controller as _ctl
 from tvsjax import manoeuvres as _man
 from tvsjax import params as _params
 from tvsjax import simulate as _sim
@@ -135,9 +136,10 @@ def effective_mu_left(case: Mapping) -> float:
     return max(float(case["mu_left"]), ENVELOPE["mu"][0] / float(case["mu"]))
 
 
-def build(cases, duration: float) -> _sim.Scenario:
+def build(cases, duration: float, controller: str = "per22") -> _sim.Scenario:
     """One stacked `Scenario` batch (leading axis = case) from case rows (structured array or
-    mappings with `CASE_FIELDS`), on the PER22 car and controller."""
+    mappings with `CASE_FIELDS`), on the PER22 car with the named controller preset
+    (`controller.PRESETS`; default PER22's)."""
     rows = [dict(zip(CASE_FIELDS, (c[f] for f in CASE_FIELDS), strict=True)) for c in cases]
     if not rows:
         raise ValueError("no cases")
@@ -151,6 +153,7 @@ def build(cases, duration: float) -> _sim.Scenario:
     stacked = _man.stack(mans)
     stacked = eqx.tree_at(lambda m: m.mu_road, stacked, stacked.mu_road * jnp.asarray(mu_wheel))
     base = _sim.Scenario.default(mans[0])
+    base = eqx.tree_at(lambda s: s.controller, base, _ctl.ControllerParams.preset(controller))
     batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
     mu = jnp.asarray([r["mu"] for r in rows], dtype=float)
     mass = jnp.asarray([r["mass_scale"] * MASS_PER22 for r in rows], dtype=float)
