@@ -109,7 +109,16 @@ halving h to 1.25 ms changes launch KPIs (speed and distance after 4 s) by < 0.0
 turn's yaw rate and lateral acceleration by < 0.01 %, and the peak yaw rate and peak sideslip
 velocity of a near-limit 60° step steer at 20 m/s by 0.05 % and 0.2 % (linearly implicit Euler:
 0.3 % and 0.85 %). Stable (no NaN, no oscillation) at h = 7.5 ms on the test manoeuvres; not at
-h = 15 ms (one substep) for a car spinning at walking speed.
+h = 15 ms (one substep) for a car spinning at walking speed. **Known limitation** (issue 12,
+fuzz case 60301 of `envelope.sample(default_rng(0), 100000)`: pedal steer, 110° at 2.4 m/s on
+μ 0.36, pedal −0.5, no motor torque): at the default 6 substeps the rear-left wheel settles
+into a spurious small chatter at its force peak (slip −0.085 ± 0.005 from 0.63 s to ~1.3 s)
+where 24 substeps keep it rolling (slip −0.001); the body states differ by ~1 % (v_x 1.920
+vs 1.900 m/s at 1.17 s), and the derivative of the 6-substep map grows ×~20 per period
+there, so the run's gradients overflow float32 (forward-mode tangents too: NaN 0.35 s after
+the chatter starts), while at 24 substeps they stay < 1e-3 (reproduce: `jax.jvp` of
+`simulate` w.r.t. `plant.mass` on that case). Any controller shows it (PER22's, the `tvsjax`
+preset).
 
 **Energy bookkeeping.** Every loss power is evaluated with the forces the integrator actually
 applied in the substep ($\Delta/h = \tfrac12[f(y_n) + \gamma hJk_1] + \tfrac12[f(y^*) +
