@@ -143,6 +143,16 @@ class NumpyPlant:
         t_rr = p["c_rr"] * np.maximum(fz, 0) * p["r_eff"] * np.tanh(om / p["omega_rr"])
         return np.stack([fx, fy, fx * c - fy * s, fx * s + fy * c, t_b, t_rr])
 
+    def slip_ratio(self, steer, y):
+        """Slip ratio S (N, 4) and its denominator [m/s] at the velocity vector y (N, 7)."""
+        p = self.p
+        vx, vy, r = (np.repeat(y[:, j, None], 4, 1) for j in range(3))
+        vix, viy = vx - r * self.py, vy + r * self.px
+        v_long = vix * np.cos(steer) + viy * np.sin(steer)
+        a = np.abs(v_long)
+        den = np.where(a >= p["v_reg"], a, (v_long**2 + p["v_reg"] ** 2) / (2 * p["v_reg"]))
+        return (p["r_eff"] * y[:, 3:] - v_long) / den, den
+
     def rates(self, y, w, t_wheel):
         p = self.p
         vx, vy, r = y[:, 0], y[:, 1], y[:, 2]
@@ -197,7 +207,13 @@ class NumpyPlant:
                 dw[j] = (forces(yj) - w0) / eps[None]
         m, izz, jw, reff = p["mass"], p["izz"], p["j_wheel"], p["r_eff"]
         d_own = -(dw[3, 4] + dw[3, 5] + reff * dw[3, 0]) / jw
-        e = 2.0 * np.maximum(d_own, 0) * jw / reff  # mirrored, as tvsjax.dynamics.linearise
+        # guard as tvsjax.dynamics.linearise: mirrored, floored at spin_floor x the secant
+        slip, den = self.slip_ratio(steer, y0)
+        big = np.abs(slip) > 1e-4
+        secant = np.where(big, w0[0] / np.where(big, slip, 1.0), dw[3, 0] * den / reff)
+        d_sec = -(dw[3, 4] + dw[3, 5] + reff * secant * reff / den) / jw
+        target = np.minimum(-np.abs(d_own), p["spin_floor"] * d_sec)
+        e = (d_own - target) * jw / reff
         dw[3, 0] += e
         dw[3, 2] += e * np.cos(steer)
         dw[3, 3] += e * np.sin(steer)
@@ -275,7 +291,8 @@ class NumpyPlant:
 
 _PARAM_NAMES = (
     "mass h_cg izz cda cla x_cop rho_air g roll_split_front c_rr omega_rr r_eff eta_gb eta_m "
-    "t_max p_max tau_motor brake_omega_off brake_fade_width v_reg j_wheel gear brake_coef mu_road"
+    "t_max p_max tau_motor brake_omega_off brake_fade_width v_reg spin_floor j_wheel gear "
+    "brake_coef mu_road"
 ).split()
 STATE_NAMES = (
     "x y psi vx vy r omega motor_torque ax ay e_batt e_slip e_aero e_rr e_brake e_gb e_motor"

@@ -119,3 +119,72 @@ def test_coasting_step_contracts_and_matches_the_converged_map(step_map):
     assert abs(fd) < 0.1
     f240, _ = _plant_step(240)
     np.testing.assert_allclose(y1, np.asarray(f240(y0)), atol=2e-3, rtol=0)
+
+
+# --- a braked wheel released past its force peak (fuzz case 60301, issue 12) ------------------
+#
+# `envelope.sample(default_rng(0), 100000)[60301]`: pedal steer 110° at 2.4 m/s on μ 0.36, pedal
+# −0.5. In period 42 the controller asks −25 N·m of the rear-left motor for one period (slip
+# −0.32, past the force peak), then 0 N·m with 0.074 MPa of brake. With the mirrored guard alone
+# (`spin_floor` = 0) the 6-substep map then held that wheel at its peak (slip −0.085 ± 0.005)
+# for 0.7 s where 8, 12, 24 and 48 substeps let it roll back to −0.001 within one period; the
+# derivative of that spurious state grew ×~20 per period, so the run's gradients overflowed
+# float32 (NaN with either controller preset). State dumped from that closed loop (float32,
+# `spin_floor` 0) after 42 periods; steer, torque and brake held at period 42's values.
+STATE_60301 = {
+    "vx": 2.330488443374634, "vy": 0.00916108675301075, "r": 0.006857695989310741,
+    "omega": (10.47550106048584, 10.435985565185547, 7.1054534912109375, 9.98801326751709),
+    "ax": -3.8015358448028564, "ay": 0.21119222044944763,
+}  # fmt: skip
+MASS_60301 = 299.40814208984375  # kg (296 · mass_scale)
+MU_60301 = 0.3605477809906006
+STEER_60301 = 0.23954825103282928  # rad, steering-wheel angle
+BRAKE_60301 = 0.07350349426269531  # MPa
+
+
+def _released_wheel(n_substeps: int, periods: int = 10):
+    """(f, pp): `periods` held 15 ms plant steps from the dumped state as a jitted function of
+    the plant parameters, returning (end velocity states (7,), rear-left slip per period)."""
+    f32 = jnp.float32
+    pp = dyn.PlantParams.per22(n_substeps=n_substeps)
+    pp = eqx.tree_at(lambda p: (p.mass, p.mu_road), pp,
+                     (jnp.asarray(MASS_60301, f32), jnp.full(4, MU_60301, f32)))
+    st = dyn.PlantState.initial(0.0, params=pp)
+    names = ("vx", "vy", "r", "omega", "ax", "ay")
+    st = eqx.tree_at(lambda s: tuple(getattr(s, k) for k in names), st,
+                     tuple(jnp.asarray(STATE_60301[k], f32) for k in names))
+    inp = dyn.PlantInput(steer=jnp.asarray(STEER_60301, f32), torque=jnp.zeros(4, f32),
+                         brake=jnp.asarray(BRAKE_60301, f32))
+
+    def f(p):
+        def body(s, _):
+            s, out = dyn.step(p, s, inp, PERIOD)
+            return s, out.slip[2]
+
+        end, slip_rl = jax.lax.scan(body, st, None, length=periods)
+        return jnp.concatenate([jnp.stack([end.vx, end.vy, end.r]), end.omega]), slip_rl
+
+    return jax.jit(f), pp
+
+
+def test_released_wheel_rolls_back_like_the_converged_map():
+    """With the default `spin_floor` (W's wheel entry at least 0.1 × the secant spin stiffness,
+    `dynamics.linearise`) the 6-substep map lets the wheel roll back as the converged map does:
+    after 10 periods every velocity state within 2e-3 [m/s, rad/s] of 240 substeps (measured
+    6.2e-4 in ω_RR, 1.4e-4 in v_x), and the rear-left slip above −0.01 from the first period on
+    (measured −0.0008; 240 substeps −0.0008). The control, `spin_floor` = 0 (the mirrored
+    tangent alone, the guard before), must still stick at the peak (slip below −0.05 in every
+    period, measured −0.085 ± 0.003), else this test no longer exercises the cause. The
+    gradient of the end state w.r.t. the mass is finite."""
+    f6, pp = _released_wheel(6)
+    y6, slip6 = map(np.asarray, f6(pp))
+    f240, pp240 = _released_wheel(240)
+    y240, slip240 = map(np.asarray, f240(pp240))
+    np.testing.assert_allclose(y6, y240, atol=2e-3, rtol=0)
+    assert np.all(slip6 > -0.01), slip6
+    assert np.all(slip240 > -0.01), slip240
+    off = eqx.tree_at(lambda p: p.spin_floor, pp, jnp.asarray(0.0, jnp.float32))
+    _, slip_off = map(np.asarray, f6(off))
+    assert np.all(slip_off < -0.05), slip_off
+    g = jax.jit(jax.grad(lambda p: jnp.sum(f6(p)[0])))(pp)
+    assert np.isfinite(float(g.mass)), g.mass

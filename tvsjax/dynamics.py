@@ -98,9 +98,20 @@ peak, $\partial F_x/\partial S < 0$, a spinning or locking wheel) is mirrored to
 so $I - \gamma hW$ never becomes singular and a wheel crossing its force peak within a
 substep is damped rather than stepped explicitly (zeroing it, as before, let a coasting wheel
 on low μ chatter across the peak with a step map 37× expanding where the converged map
-contracts; `linearise`). Positions and heading use the trapezoidal
-rule on the velocities. The loads, lagged by one substep, and the piecewise motor limits make
-the overall convergence first order in h with a small constant.
+contracts; `linearise`). Floor: near the peak the tangent $\partial F_x/\partial S$ passes
+through 0, so $-|d|$ alone again let a wheel step explicitly there; the wheel's entry is
+therefore at least `spin_floor` (default 0.1) times the *secant* spin stiffness (the same
+expression with $F_x/S$ in place of $\partial F_x/\partial S$, > 0 across the peak). Issue 12,
+fuzz case 60301 (pedal steer 110° at 2.4 m/s on μ 0.36, a braked rear wheel released past
+its peak): with the mirror alone the 6-substep map held that wheel at its peak (slip −0.085
+± 0.005 for 0.7 s, a spurious state of the discrete map) where 8…48 substeps let it roll
+back to −0.001 within one period, and the run's gradients overflowed float32; with the floor
+the 6-substep map rolls back as the converged one does (tests/test_standstill_gradients.py).
+Floor 0.1 vs 0.3 vs 1 (float64 yaw_rms at 6 substeps against 48, fuzz cases 60301, 95035,
+84511): −0.02 %/−0.9 %/+7.9 %, −0.06 %/+2.8 %/+10.9 %, −0.15 %/+138 %/+12.2 % (mirror
+alone: +0.55 %/−22 %/+7.7 %): a large floor over-damps the wheel. Positions and heading use
+the trapezoidal rule on the velocities. The loads, lagged by one substep, and the piecewise
+motor limits make the overall convergence first order in h with a small constant.
 
 Each call of `step(params, state, inputs, dt)` holds the inputs constant (zero-order hold, the
 controller period, TVS_SPEC 1: 15 ms) and takes `params.n_substeps` equal substeps (default 6,
@@ -109,16 +120,7 @@ halving h to 1.25 ms changes launch KPIs (speed and distance after 4 s) by < 0.0
 turn's yaw rate and lateral acceleration by < 0.01 %, and the peak yaw rate and peak sideslip
 velocity of a near-limit 60° step steer at 20 m/s by 0.05 % and 0.2 % (linearly implicit Euler:
 0.3 % and 0.85 %). Stable (no NaN, no oscillation) at h = 7.5 ms on the test manoeuvres; not at
-h = 15 ms (one substep) for a car spinning at walking speed. **Known limitation** (issue 12,
-fuzz case 60301 of `envelope.sample(default_rng(0), 100000)`: pedal steer, 110° at 2.4 m/s on
-μ 0.36, pedal −0.5, no motor torque): at the default 6 substeps the rear-left wheel settles
-into a spurious small chatter at its force peak (slip −0.085 ± 0.005 from 0.63 s to ~1.3 s)
-where 24 substeps keep it rolling (slip −0.001); the body states differ by ~1 % (v_x 1.920
-vs 1.900 m/s at 1.17 s), and the derivative of the 6-substep map grows ×~20 per period
-there, so the run's gradients overflow float32 (forward-mode tangents too: NaN 0.35 s after
-the chatter starts), while at 24 substeps they stay < 1e-3 (reproduce: `jax.jvp` of
-`simulate` w.r.t. `plant.mass` on that case). Any controller shows it (PER22's, the `tvsjax`
-preset).
+h = 15 ms (one substep) for a car spinning at walking speed.
 
 **Energy bookkeeping.** Every loss power is evaluated with the forces the integrator actually
 applied in the substep ($\Delta/h = \tfrac12[f(y_n) + \gamma hJk_1] + \tfrac12[f(y^*) +
@@ -236,6 +238,13 @@ def motor_rpm_torque_limit(omega_m: ArrayLike) -> Array:
 # --- parameters -------------------------------------------------------------------------------
 
 
+SPIN_FLOOR = 0.1
+"""Default `PlantParams.spin_floor` (module docstring, guard): W's wheel-spin entry is at least
+a tenth of the secant spin stiffness (issue 12, fuzz cases 60301 and 95035)."""
+_SECANT_SLIP = 1e-4
+"""|S| below which the secant F_x/S is taken as the tangent ∂F_x/∂S (equal to O(S) there)."""
+
+
 def _scalar(x: ArrayLike) -> Array:
     return jnp.asarray(x, dtype=float)
 
@@ -305,6 +314,9 @@ class PlantParams(eqx.Module):
                                     doc="width of the brakes' C1 fade (module docstring)")
     v_reg: Array = param(V_REG, "m/s", lo=0.0, plausible=(1e-3, 5.0),
                          doc="standstill regularisation speed of the slip quantities")
+    spin_floor: Array = param(SPIN_FLOOR, "-", lo=0.0, lo_open=False, plausible=(0.0, 1.0),
+                              doc="floor of W's wheel-spin entry, as a fraction of the secant "
+                                  "spin stiffness (module docstring, guard; 0: none)")
     j_wheel: Array = param(0.25, "kg*m^2", lo=0.0, plausible=(1e-3, 10.0), per_wheel=True,
                            doc="spin inertia of wheel, rotor and reflected drivetrain",
                            source="ASSUMED")
@@ -671,8 +683,13 @@ def linearise(
     partials ∂(F_x, F_y)/∂(α, S) come from two forward-mode tangents of `tire.forces_at` (the
     fits reused), the kinematic partials ∂(α, S)/∂(v_x, v_y, r, ω_i) from four tangents of
     the cheap kinematics, and the chain rule joins them. Guard: a positive wheel diagonal d (tire
-    past its peak) is replaced by −d, so I − γhW stays regular and the wheel's stage is damped.
-    It used to be set to 0 (that wheel then stepped explicitly); at walking speed on low μ
+    past its peak) is replaced by −d, so I − γhW stays regular and the wheel's stage is damped,
+    and the entry is floored at `params.spin_floor` times the secant spin stiffness (F_x/S
+    instead of ∂F_x/∂S; at |S| < 1e-4 the tangent, equal to O(S)), which the tangent does not
+    give at the force peak itself (module docstring: fuzz case 60301). The correction to W
+    that the guard and the floor make is held constant under differentiation (as the mirror's
+    always was): where it acts, the derivative is that of the map with the correction frozen.
+    The mirror used to be set to 0 (that wheel then stepped explicitly); at walking speed on low μ
     that made a coasting wheel chatter across its force peak, a 2.5 ms substep map with
     |∂ω⁺/∂ω| ≈ 37 per 15 ms where the converged map (n_substeps 12…60) contracts to 0.01,
     and the adjoint overflowed float32 (tests/test_standstill_gradients.py, issue 12).
@@ -720,7 +737,13 @@ def linearise(
     # damps instead of stepping explicitly (W-method: the order is kept; see the docstring)
     m, izz, jw = p.mass, p.izz, p.j_wheel
     d_own = -(dtb[3] + dtrr[3] + p.r_eff * dfx[3]) / jw
-    e = sg(2.0 * jnp.maximum(d_own, 0.0) * jw / p.r_eff)
+    # floor: at least `spin_floor` times the secant spin stiffness (F_x/S for ∂F_x/∂S), which
+    # stays > 0 across the force peak where the tangent passes through 0
+    big = jnp.abs(slip) > _SECANT_SLIP
+    secant = jnp.where(big, fx / jnp.where(big, slip, 1.0), fx_s)  # [N per unit slip] >= 0
+    d_sec = -(dtb[3] + dtrr[3] + p.r_eff * secant * d_slip[3]) / jw  # <= 0
+    target = jnp.minimum(-jnp.abs(d_own), p.spin_floor * d_sec)
+    e = sg((d_own - target) * jw / p.r_eff)
     dfx = dfx.at[3].add(e)
     dw = _Wheel(
         fx=dfx, fy=dfy, fxb=dfx * cs - dfy * sn, fyb=dfx * sn + dfy * cs, t_brake=dtb, t_rr=dtrr

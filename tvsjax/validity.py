@@ -58,6 +58,7 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "plant.brake_omega_off": (0.0, _INF, True),
     "plant.brake_fade_width": (0.0, _INF, False),
     "plant.v_reg": (0.0, _INF, False),
+    "plant.spin_floor": (0.0, _INF, True),
     "plant.j_wheel": (0.0, _INF, False),
     "plant.gear": (0.0, _INF, False),
     "plant.brake_coef": (0.0, _INF, True),
