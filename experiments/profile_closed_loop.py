@@ -8,7 +8,8 @@ set), and
 
 - FLOPs and bytes come from XLA's cost analysis of that stage (one call, so no scan body is
   counted once for many trips): the plant step's count is the substep's times `n_substeps`
-  plus the end-of-step part, the KPIs' count is per run divided by the number of periods.
+  plus the end-of-step part (`dynamics.step_output`, counted alone), the KPIs' count is per
+  run divided by the number of periods.
   The column "loop" says where a stage program still holds a `while` (checked in the HLO):
   the driver's and KPIs' `searchsorted` binary searches (~8 trips of a few compares, counted
   once: a negligible undercount). The whole loop's own cost analysis (which
@@ -256,6 +257,22 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
         carried=(1, 2, 3, 4),
     )
 
+    # the step's end-of-step part (`dynamics.step_output`) alone, on one substep's outputs
+    def sub_out(p, st, sw, tq, bp):
+        inp = dyn.PlantInput(steer=sw, torque=tq, brake=bp)
+        w4 = steering.wheel_steer(p.steering, sw)
+        return (w4, *dyn.substep(p, st, inp, w4, h))
+
+    w4, ps1, extra1 = jax.jit(jax.vmap(sub_out))(pp, ps, steer_wheel, torque, brake_p)
+    out_row = _stage(
+        "plant: end-of-step outputs",
+        jax.vmap(lambda p, st, new, ex, w: dyn.step_output(p, st, new, ex, w, period)),
+        (pp, ps, ps1, extra1, w4),
+        batch,
+        repeats,
+        carried=(1, 2, 3, 4),
+    )
+
     def plant_step(p, st, sw, tq, bp):
         return dyn.step(p, st, dyn.PlantInput(steer=sw, torque=tq, brake=bp), period)
 
@@ -292,12 +309,13 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
         "has_loop": whole["has_loop"],
     }
     rows.insert(3, ctl_other)
-    # plant: FLOPs = n_substeps x substep + the step's own part (its cost analysis counts the
-    # substep scan body once); time = the whole step timed (one call, as in the loop)
-    once = {k: plant_row[k] - sub_row[k] / n_sub for k in ("flops", "transcendentals", "bytes")}
+    # plant: FLOPs = n_substeps x substep + the end-of-step part, each counted alone (the
+    # step's own cost analysis counts the substep scan body once, and XLA may hoist part of
+    # the body out of the loop, so "step - substep" is not the end-of-step part); time = the
+    # whole step timed (one call, as in the loop)
     plant = {
         "stage": f"plant: step = {n_sub} substeps + end-of-step outputs",
-        **{k: sub_row[k] + once[k] for k in ("flops", "transcendentals", "bytes")},
+        **{k: sub_row[k] + out_row[k] for k in ("flops", "transcendentals", "bytes")},
         "time_us": plant_row["time_us"],
         "has_loop": sub_row["has_loop"],
     }
@@ -322,6 +340,7 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
         "n_substeps": n_sub,
         "stages": rows,
         "plant_substep_alone": sub_row,
+        "plant_step_output_alone": out_row,
         "sum_of_stages": total,
         "full_loop": {
             "time_us_per_car_step": us_loop,

@@ -47,7 +47,11 @@ def test_profile_closed_loop_smoke(tmp_path):
     assert not stages["controller: allocator (solve)"]["has_loop"]
     plant = next(r for n, r in stages.items() if n.startswith("plant"))
     # "plant_substep_alone" is already n_substeps x one substep; the step adds its outputs
-    assert plant["flops"] >= rep["plant_substep_alone"]["flops"] > 0
+    # (counted alone: the step's own count holds the substep scan body once, after XLA's
+    # loop-invariant hoisting, so it is no measure of the end-of-step part)
+    out = rep["plant_step_output_alone"]["flops"]
+    assert out > 0 and not rep["plant_step_output_alone"]["has_loop"]
+    assert plant["flops"] == rep["plant_substep_alone"]["flops"] + out
     assert rep["assumed_peak_gflops"] > 0 and rep["achieved_gflops"] > 0
     assert (tmp_path / "profile_closed_loop.json").exists()
 

@@ -194,6 +194,7 @@ __all__ = [
     "pose_update",
     "simulate_open_loop",
     "step",
+    "step_output",
     "substep",
     "wheel_loads",
 ]
@@ -918,11 +919,19 @@ def step(
 
     new, extras = jax.lax.scan(body, state, None, length=p.n_substeps)
     last = jax.tree_util.tree_map(lambda a: a[-1], extras)
+    return new, step_output(p, state, new, last, steer, p.n_substeps * h)
 
+
+def step_output(
+    params: PlantParams, state: PlantState, new: PlantState, last: dict, steer: Array, dt_
+) -> PlantOutput:
+    """The end-of-step part of `step`: its `PlantOutput` from the states before (`state`) and
+    after (`new`) the step of `dt_` [s], the last substep's per-wheel outputs `last` (the dict
+    `substep` returns) and the wheel angles `steer` (4,) [rad]; powers are step means."""
+    p = params
     # end-of-step kinematics (slip angle and ratio at the new state, as the sensors see them)
     ones4 = jnp.ones(4, dtype=new.vx.dtype)
     alpha, slip = _kinematics4(p, steer, new.vx * ones4, new.vy * ones4, new.r * ones4, new.omega)
-    dt_ = p.n_substeps * h
     out = PlantOutput(
         fz=last["fz"],
         alpha=alpha,
@@ -945,7 +954,7 @@ def step(
         p_motor=(new.e_motor - state.e_motor) / dt_,
         p_brake=(new.e_brake - state.e_brake) / dt_,
     )
-    return new, out
+    return out
 
 
 def simulate_open_loop(
