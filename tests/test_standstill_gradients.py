@@ -175,7 +175,8 @@ def test_released_wheel_rolls_back_like_the_converged_map():
     (measured −0.0008; 240 substeps −0.0008). The control, `spin_floor` = 0 (the mirrored
     tangent alone, the guard before), must still stick at the peak (slip below −0.05 in every
     period, measured −0.085 ± 0.003), else this test no longer exercises the cause. The
-    gradient of the end state w.r.t. the mass is finite."""
+    derivative of the end state w.r.t. the mass (forward mode, cheaper to compile than the
+    reverse pass) is finite."""
     f6, pp = _released_wheel(6)
     y6, slip6 = map(np.asarray, f6(pp))
     f240, pp240 = _released_wheel(240)
@@ -186,5 +187,8 @@ def test_released_wheel_rolls_back_like_the_converged_map():
     off = eqx.tree_at(lambda p: p.spin_floor, pp, jnp.asarray(0.0, jnp.float32))
     _, slip_off = map(np.asarray, f6(off))
     assert np.all(slip_off < -0.05), slip_off
-    g = jax.jit(jax.grad(lambda p: jnp.sum(f6(p)[0])))(pp)
-    assert np.isfinite(float(g.mass)), g.mass
+    def end_state(mass):
+        return f6(eqx.tree_at(lambda p: p.mass, pp, mass))[0]
+
+    _, tangent = jax.jit(lambda m: jax.jvp(end_state, (m,), (jnp.ones_like(m),)))(pp.mass)
+    assert np.all(np.isfinite(np.asarray(tangent))), tangent
