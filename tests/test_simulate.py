@@ -191,9 +191,10 @@ def test_frozen_jacobian_gradient_is_a_descent_quality_approximation(x64):
     """`Ros2(frozen_jacobian=True)` (W held constant in reverse mode, dynamics.linearise): the
     derivative of the W-method with W frozen, NOT of the map that is run. Against central
     differences of the discrete map (the same setup as the 2000-plant-step test above) it was
-    measured 1.1-4.2 % off per component with a gradient direction cosine of 0.9998, at about
-    2x the forward time instead of ~50-90x for the exact reverse pass on this CPU. Checked:
-    every component within 5 % and the direction within cos > 0.999."""
+    measured 1.1-4.2 % off per component with a gradient direction cosine of 0.9998 (it is
+    cheaper to compile and run in reverse mode; docs/timings.md has the measured costs, which
+    an early version of this docstring overstated). Checked: every component within 5 % and
+    the direction within cos > 0.999."""
     from tvsjax import dynamics as D
 
     m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=5.0)
