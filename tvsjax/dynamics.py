@@ -686,10 +686,11 @@ def linearise(
     the cheap kinematics, and the chain rule joins them. Guard: a positive wheel diagonal d (tire
     past its peak) is replaced by −d, so I − γhW stays regular and the wheel's stage is damped,
     and the entry is floored at `params.spin_floor` times the secant spin stiffness (F_x/S
-    instead of ∂F_x/∂S; at |S| < 1e-4 the tangent, equal to O(S)), which the tangent does not
-    give at the force peak itself (module docstring: fuzz case 60301). The correction to W
-    that the guard and the floor make is held constant under differentiation (as the mirror's
-    always was): where it acts, the derivative is that of the map with the correction frozen.
+    instead of ∂F_x/∂S; at |S| < 1e-4 the tangent, equal to it there to O(S)), which the
+    tangent does not give at the force peak itself (module docstring: fuzz case 60301). The
+    correction to W that the guard and the floor make is held constant under differentiation
+    (as the mirror's always was): where it acts, the derivative is that of the map with the
+    correction frozen.
     The mirror used to be set to 0 (that wheel then stepped explicitly); at walking speed on low μ
     that made a coasting wheel chatter across its force peak, a 2.5 ms substep map with
     |∂ω⁺/∂ω| ≈ 37 per 15 ms where the converged map (n_substeps 12…60) contracts to 0.01,
