@@ -128,30 +128,26 @@ class NumpyPlant:
         tm = self.tire_model
         return tm.forces(tm.fits(fz, self.p["mu_road"]), alpha, slip)
 
-    def wheel_forces(self, fz, steer, brake, vx, vy, r, om):
-        """Per-wheel (fx, fy, fxb, fyb, t_brake, t_rr), each (N, 4); vx, vy, r are (N, 4)."""
+    def slips(self, steer, vx, vy, r, om):
+        """Per-wheel slip angle α, slip ratio S and S's denominator [m/s], each (N, 4)."""
         p = self.p
         vix, viy = vx - r * self.py, vy + r * self.px
         c, s = np.cos(steer), np.sin(steer)
         v_long, v_lat = vix * c + viy * s, -vix * s + viy * c
         a = np.abs(v_long)
         den = np.where(a >= p["v_reg"], a, (v_long**2 + p["v_reg"] ** 2) / (2 * p["v_reg"]))
-        alpha, slip = -np.arctan2(v_lat, den), (p["r_eff"] * om - v_long) / den
+        return -np.arctan2(v_lat, den), (p["r_eff"] * om - v_long) / den, den
+
+    def wheel_forces(self, fz, steer, brake, vx, vy, r, om):
+        """Per-wheel (fx, fy, fxb, fyb, t_brake, t_rr), each (N, 4); vx, vy, r are (N, 4)."""
+        p = self.p
+        c, s = np.cos(steer), np.sin(steer)
+        alpha, slip, _ = self.slips(steer, vx, vy, r, om)
         fx, fy = self.tire(fz, alpha, slip)
         u = np.clip((np.abs(om) - p["brake_omega_off"]) / p["brake_fade_width"] + 0.5, 0, 1)
         t_b = p["brake_coef"] * np.maximum(brake, 0)[:, None] * np.sign(om) * u * u * (3 - 2 * u)
         t_rr = p["c_rr"] * np.maximum(fz, 0) * p["r_eff"] * np.tanh(om / p["omega_rr"])
         return np.stack([fx, fy, fx * c - fy * s, fx * s + fy * c, t_b, t_rr])
-
-    def slip_ratio(self, steer, y):
-        """Slip ratio S (N, 4) and its denominator [m/s] at the velocity vector y (N, 7)."""
-        p = self.p
-        vx, vy, r = (np.repeat(y[:, j, None], 4, 1) for j in range(3))
-        vix, viy = vx - r * self.py, vy + r * self.px
-        v_long = vix * np.cos(steer) + viy * np.sin(steer)
-        a = np.abs(v_long)
-        den = np.where(a >= p["v_reg"], a, (v_long**2 + p["v_reg"] ** 2) / (2 * p["v_reg"]))
-        return (p["r_eff"] * y[:, 3:] - v_long) / den, den
 
     def rates(self, y, w, t_wheel):
         p = self.p
@@ -208,7 +204,8 @@ class NumpyPlant:
         m, izz, jw, reff = p["mass"], p["izz"], p["j_wheel"], p["r_eff"]
         d_own = -(dw[3, 4] + dw[3, 5] + reff * dw[3, 0]) / jw
         # guard as tvsjax.dynamics.linearise: mirrored, floored at spin_floor x the secant
-        slip, den = self.slip_ratio(steer, y0)
+        b = lambda x: np.repeat(x[:, None], 4, 1)  # noqa: E731
+        _, slip, den = self.slips(steer, b(y0[:, 0]), b(y0[:, 1]), b(y0[:, 2]), y0[:, 3:])
         big = np.abs(slip) > 1e-4
         secant = np.where(big, w0[0] / np.where(big, slip, 1.0), dw[3, 0] * den / reff)
         d_sec = -(dw[3, 4] + dw[3, 5] + reff * secant * reff / den) / jw

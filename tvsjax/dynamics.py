@@ -738,12 +738,16 @@ def linearise(
     # dF_x/dω that makes it −|d|, its mirror image, so I − γhW stays regular and the stage
     # damps instead of stepping explicitly (W-method: the order is kept; see the docstring)
     m, izz, jw = p.mass, p.izz, p.j_wheel
-    d_own = -(dtb[3] + dtrr[3] + p.r_eff * dfx[3]) / jw
+
+    def spin_entry(dfx_domega):  # ∂ω̇/∂ω of each wheel for a given ∂F_x/∂ω
+        return -(dtb[3] + dtrr[3] + p.r_eff * dfx_domega) / jw
+
+    d_own = spin_entry(dfx[3])
     # floor: at least `spin_floor` times the secant spin stiffness (F_x/S for ∂F_x/∂S), which
     # stays > 0 across the force peak where the tangent passes through 0
     big = jnp.abs(slip) > _SECANT_SLIP
     secant = jnp.where(big, fx / jnp.where(big, slip, 1.0), fx_s)  # [N per unit slip] >= 0
-    d_sec = -(dtb[3] + dtrr[3] + p.r_eff * secant * d_slip[3]) / jw  # <= 0
+    d_sec = spin_entry(secant * d_slip[3])  # <= 0
     target = jnp.minimum(-jnp.abs(d_own), p.spin_floor * d_sec)
     e = sg((d_own - target) * jw / p.r_eff)
     dfx = dfx.at[3].add(e)
