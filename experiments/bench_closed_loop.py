@@ -6,7 +6,9 @@ manoeuvre set (constant-velocity turns, step steer, skidpad, acceleration, braki
 - compile time (first call) and run time (median of repeats, `block_until_ready`) of
   `simulate_batch` with the differentiable allocator, as controller periods × scenarios per
   second ("car-steps/s"; each period is `PlantParams.n_substeps` plant substeps, so plant
-  steps/s is that times larger);
+  steps/s is that times larger); on one device and, where there are several, split over all
+  of them (`tvsjax.devices`; the script creates one CPU device per core as the `tvsjax`
+  command does, `--devices N` to choose), the two alternated in one run;
 - (a) the whole closed loop in NumPy (`experiments/numpy_closed_loop.py`: driver, controller,
   the allocator's closed-form solver, plant), vectorised over scenarios, in the SAME dtype as
   the JAX run, and the ratio JAX / NumPy of car-steps/s measured in this run; and the NumPy
@@ -16,7 +18,7 @@ manoeuvre set (constant-velocity turns, step steer, skidpad, acceleration, braki
 - the peak resident memory of the process.
 
     python experiments/bench_closed_loop.py --out runs/bench_closed_loop [--batches 1 64 1024 4096]
-        [--duration 2.0] [--repeats 3] [--exact-batches 1 16]
+        [--duration 2.0] [--repeats 3] [--exact-batches 1 16] [--devices N]
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ import numpy as np
 from tvsjax import manoeuvres as man
 from tvsjax import simulate as sim
 from tvsjax._io import write_json
+from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults
 from tvsjax.controller import Allocation
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -70,30 +73,46 @@ def _time(fn, repeats):
     return max(first - med, 0.0), med
 
 
-def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE):
+def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE, devices=(None,)):
+    """`simulate_batch` at each batch, on each device count of `devices` (None = every local
+    device; 1 = one), the counts' repeats alternated so that machine drift hits them alike."""
     cfg = sim.SimConfig(duration=duration, allocation=allocation)
     out = []
     for b in batches:
         sc = scenario_batch(b, duration)
         n_periods = sim.n_periods(cfg, float(sc.controller.period))
-        compile_s, run_s = _time(lambda sc=sc: sim.simulate_batch(sc, cfg), repeats)
-        res = sim.simulate_batch(sc, cfg)
         steps = b * n_periods
-        out.append(
-            {
+        calls = {d: (lambda sc=sc, d=d: sim.simulate_batch(sc, cfg, devices=d)) for d in devices}
+        first = {}
+        for d, fn in calls.items():
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(fn())
+            first[d] = time.perf_counter() - t0
+        runs = {d: [] for d in devices}
+        for _ in range(repeats):
+            for d, fn in calls.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn())
+                runs[d].append(time.perf_counter() - t0)
+        for d in devices:
+            run_s = statistics.median(runs[d])
+            used = 1 if allocation == Allocation.EXACT else (
+                jax.local_device_count() if d is None else min(d, jax.local_device_count()))
+            row = {
                 "batch": b,
+                "devices": used,
                 "periods_per_scenario": n_periods,
-                "compile_s": compile_s,
+                "compile_s": max(first[d] - run_s, 0.0),
                 "run_s": run_s,
                 "car_steps_per_s": steps / run_s,
                 "plant_steps_per_s": steps * int(sc.plant.n_substeps) / run_s,
                 "numerical_failures": int(np.sum(np.asarray(res.status) & sim.Status.NUMERICAL)),
             }
-        )
-        print(
-            f"  {allocation.value:14s} B={b:5d}: compile {compile_s:6.1f} s, run {run_s:7.3f} s,"
-            f" {steps / run_s:12.0f} car-steps/s"
-        )
+            out.append(row)
+            print(
+                f"  {allocation.value:14s} B={b:5d} on {used:2d} device(s): compile"
+                f" {row['compile_s']:6.1f} s, run {run_s:7.3f} s, {steps / run_s:12.0f} car-steps/s"
+            )
     return out
 
 
@@ -168,22 +187,37 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--smoke", action="store_true", help="tiny sizes (the test suite runs this)")
+    ap.add_argument(
+        "--devices", type=int, default=None,
+        help="CPU devices to create, as the tvsjax command does (default: one per core, "
+        "tvsjax.cli.xla.cpu_device_count); the JAX loop is timed on one device and on all",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     if args.smoke:
         args.batches, args.exact_batches, args.duration, args.repeats = [2], [1], 0.3, 1
+    # as the `tvsjax` command does, before JAX's first computation (no effect if JAX already
+    # runs in this process, e.g. the test suite calling main())
+    apply_xla_cpu_defaults()
+    apply_cpu_devices(args.devices)
+    # one device and all of them, alternated (the smoke run: all of them only, one compile)
+    counts = (1, None) if jax.local_device_count() > 1 and not args.smoke else (None,)
 
-    print(f"closed loop, {args.duration} s manoeuvres, backend {jax.default_backend()}")
-    jx = bench_jax(args.batches, args.duration, args.repeats)
+    print(f"closed loop, {args.duration} s manoeuvres, backend {jax.default_backend()},"
+          f" {jax.local_device_count()} device(s)")  # fmt: skip
+    jx = bench_jax(args.batches, args.duration, args.repeats, devices=counts)
     npl = bench_numpy_loop(args.batches, args.duration, args.repeats)
+    by_batch = {r["batch"]: r for r in npl}
     ratios = [
-        {"batch": a["batch"], "jax_over_numpy_loop": a["car_steps_per_s"] / b["car_steps_per_s"]}
-        for a, b in zip(jx, npl, strict=True)
-    ]
-    print("  batch   JAX car-steps/s   NumPy loop car-steps/s   ratio")
-    for a, b, r in zip(jx, npl, ratios, strict=True):
+        {"batch": a["batch"], "devices": a["devices"],
+         "jax_over_numpy_loop": a["car_steps_per_s"] / by_batch[a["batch"]]["car_steps_per_s"]}
+        for a in jx
+    ]  # fmt: skip
+    print("  batch devices   JAX car-steps/s   NumPy loop car-steps/s   ratio")
+    for a, r in zip(jx, ratios, strict=True):
+        b = by_batch[a["batch"]]
         print(
-            f"  {a['batch']:5d} {a['car_steps_per_s']:17.0f} {b['car_steps_per_s']:24.0f}"
-            f" {r['jax_over_numpy_loop']:7.1f}x"
+            f"  {a['batch']:5d} {a['devices']:7d} {a['car_steps_per_s']:17.0f}"
+            f" {b['car_steps_per_s']:24.0f} {r['jax_over_numpy_loop']:7.1f}x"
         )
     report = {
         "duration_s": args.duration,
@@ -201,6 +235,7 @@ def main(argv=None):
             "platform": platform.platform(),
             "jax_backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()],
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "jax_version": jax.__version__,
         },
     }

@@ -17,13 +17,20 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from tvsjax._progress import CACHE_ENV, cache_switched_off, enable_compilation_cache  # noqa: E402
-from tvsjax.cli.xla import apply_xla_cpu_defaults  # noqa: E402
+from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults  # noqa: E402
 
 # The CLI's XLA code-generation defaults (`tvsjax.cli.xla.XLA_CPU_DEFAULTS`), so that the suite
 # compiles with the CLI's XLA settings (but for the optimisation level below); set before the
 # first computation of the session and inherited by subprocesses. TVSJAX_XLA_CPU_DEFAULTS=0
 # runs the suite with XLA's own defaults.
 apply_xla_cpu_defaults()
+
+# Two CPU devices in every test process (and, inherited, in the CLI subprocesses), as the CLI
+# makes on a 2-core machine (`tvsjax.cli.xla.apply_cpu_devices`): batched simulations and
+# tuning minibatches of even size are then split over two devices (`tvsjax.devices`), so the
+# suite runs the sharded programs users run. Fixed at 2, not one per core, so the suite
+# computes the same on every machine. TVSJAX_TEST_CPU_DEVICES=1 runs it on one device.
+apply_cpu_devices(int(os.environ.get("TVSJAX_TEST_CPU_DEVICES", "2")))
 
 # Test session only (never the CLI): LLVM optimisation level 0 in XLA's CPU backend. The suite's
 # time is mostly compilation (docs/timings.md), and level 0 skips LLVM's optimisation passes.

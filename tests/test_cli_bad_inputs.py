@@ -110,3 +110,12 @@ def test_flag_type_errors_are_argparse_errors(capsys):
         main(["sweep", "spec.toml", "--workers", "0"])
     assert exc.value.code == 2
     assert "expected an integer >= 1, got 0" in capsys.readouterr().err
+
+
+def test_bad_cpu_device_count_is_a_clear_error(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("TVSJAX_CPU_DEVICES", "many")
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "TVSJAX_CPU_DEVICES must be a positive integer, got 'many'" in err
+    assert "Traceback" not in err and not (tmp_path / "run").exists()

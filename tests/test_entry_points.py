@@ -1,4 +1,4 @@
-"""Entry-point helpers (`tvsjax.cli.xla`): XLA's CPU code-generation defaults."""
+"""Entry-point helpers (`tvsjax.cli.xla`): XLA's CPU code-generation defaults and CPU devices."""
 
 from __future__ import annotations
 
@@ -44,3 +44,39 @@ def test_other_jaxlib_versions_get_no_flags(env, version):
     # XLA aborts the process on a flag it does not know: only the measured version gets them
     env.setattr(jaxlib, "__version__", version)
     assert P.apply_xla_cpu_defaults() == ()
+
+
+# --- CPU devices (`apply_cpu_devices`) -------------------------------------------------------
+
+
+@pytest.fixture
+def dev_env(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.delenv(P.CPU_DEVICES_ENV, raising=False)
+    return monkeypatch
+
+
+def test_one_device_per_usable_core_by_default(dev_env):
+    dev_env.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    assert P.cpu_device_count() == 3
+    assert P.apply_cpu_devices() == 3
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3"
+    dev_env.setattr(os, "sched_getaffinity", lambda pid: set(range(64)), raising=False)
+    assert P.cpu_device_count() == P.MAX_CPU_DEVICES
+
+
+def test_device_count_from_the_environment_and_the_callers_flag_wins(dev_env):
+    dev_env.setenv(P.CPU_DEVICES_ENV, "1")
+    assert P.apply_cpu_devices() == 1
+    assert "XLA_FLAGS" not in os.environ  # one device: XLA's default, nothing added
+    dev_env.setenv(P.CPU_DEVICES_ENV, "4")
+    dev_env.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert P.apply_cpu_devices() == 2
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+
+
+@pytest.mark.parametrize("bad", ["0", "-2", "two", "1.5"])
+def test_bad_device_count_is_refused_by_name(dev_env, bad):
+    dev_env.setenv(P.CPU_DEVICES_ENV, bad)
+    with pytest.raises(ValueError, match=P.CPU_DEVICES_ENV):
+        P.apply_cpu_devices()

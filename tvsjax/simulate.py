@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from tvsjax import controller as _ctl
+from tvsjax import devices as _devices
 from tvsjax import driver as _drv
 from tvsjax import dynamics as _dyn
 from tvsjax import kpis as _kpis
@@ -103,9 +104,10 @@ class SimConfig(eqx.Module):
     - `record_allocation`: also return every controller step's allocation problem
       (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
-    - `chunk`: `simulate_batch` runs batches larger than this as a loop over chunks of this
-      many scenarios inside the one compiled call (`jax.lax.map` with `batch_size`), which
-      keeps the working set in cache at large batches; 0 (default) = one vmap over the batch.
+    - `chunk`: `simulate_batch` runs batches (per device, `tvsjax.devices`) larger than this
+      as a loop over chunks of this many scenarios inside the one compiled call
+      (`jax.lax.map` with `batch_size`), which keeps the working set in cache at large
+      batches; 0 (default) = one vmap over the batch.
       Per-scenario results agree with the unchunked call to float rounding (XLA vectorises
       the two shapes differently).
     - `slipmin`: settings of slip-minimisation allocation, used where the controller's
@@ -388,16 +390,36 @@ def window_status(flags: Array, trace: _kpis.Trace, man: Manoeuvre, duration: Ar
     return flags.astype(jnp.int32), track
 
 
-@eqx.filter_jit
-def simulate_batch(scenarios: Scenario, config: SimConfig | None = None) -> SimResult:
-    """Simulate a batch of scenarios (leading axis on every leaf) in one compiled call
-    (`SimConfig.chunk` > 0: as a loop over chunks of that many scenarios)."""
+def simulate_batch(
+    scenarios: Scenario, config: SimConfig | None = None, devices: int | None = None
+) -> SimResult:
+    """Simulate a batch of scenarios (leading axis on every leaf) in one compiled call.
+
+    With several local devices (`tvsjax.devices`: GPUs, or the CPU devices the `tvsjax`
+    command makes, one per core) the batch is split over them (at most `devices` of them;
+    None = all, 1 = one device), padded to a multiple of their number by repeating the last
+    scenario (the copies are dropped); the exact allocator's host callbacks run on one device.
+    On each device `SimConfig.chunk` > 0 runs the slice as a loop over chunks of that many
+    scenarios."""
     if config is None:
         config = SimConfig()
-    n = jax.tree.leaves(scenarios)[0].shape[0]
-    if 0 < config.chunk < n:
-        return jax.lax.map(lambda s: simulate(s, config), scenarios, batch_size=config.chunk)
-    return jax.vmap(lambda s: simulate(s, config))(scenarios)
+    n = _devices.batch_size(scenarios)
+    shards = 1 if config.allocation == Allocation.EXACT else _devices.n_shards(n, exact=False)
+    if devices is not None:
+        shards = max(1, min(shards, int(devices)))
+    padded, n = _devices.pad_batch(scenarios, shards)
+    return _devices.unpad(_simulate_batch(padded, config, shards), n)
+
+
+@eqx.filter_jit
+def _simulate_batch(scenarios: Scenario, config: SimConfig, shards: int) -> SimResult:
+    def local(batch):
+        n = _devices.batch_size(batch)
+        if 0 < config.chunk < n:
+            return jax.lax.map(lambda s: simulate(s, config), batch, batch_size=config.chunk)
+        return jax.vmap(lambda s: simulate(s, config))(batch)
+
+    return _devices.map_sharded(local, scenarios, shards)
 
 
 def decimate(trace: _kpis.Trace, k: int) -> _kpis.Trace:

@@ -18,6 +18,13 @@ XLA code generation: on jaxlib 0.10 `main` adds `--xla_cpu_use_fusion_emitters=f
 `XLA_FLAGS` before the first computation (about a third less compile time for the tuning
 gradient on CPU, measured in docs/timings.md); `TVSJAX_XLA_CPU_DEFAULTS=0` leaves XLA's
 defaults, a value the caller put in `XLA_FLAGS` wins (`tvsjax.cli.xla.apply_xla_cpu_defaults`).
+
+CPU devices: `main` also asks XLA for one CPU device per usable core (at most 16;
+`TVSJAX_CPU_DEVICES=N` sets the count, 1 = XLA's single device; `tvsjax.cli.xla.
+apply_cpu_devices`), and batched simulations and tuning minibatches are split over them
+(`tvsjax.devices`): one XLA CPU program runs on about one core, so this is what makes a batch
+use the machine (about 2× at batch 1024 on 2 cores). Results agree with the one-device run to
+float32 rounding (~1e-5 relative on KPIs), not bit for bit.
 """
 
 from __future__ import annotations
@@ -74,9 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    from tvsjax.cli.xla import apply_xla_cpu_defaults
+    from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults
 
     apply_xla_cpu_defaults()  # before JAX's first computation (XLA reads XLA_FLAGS once)
+    try:
+        apply_cpu_devices()
+    except ValueError as exc:
+        print(f"tvsjax: error: {exc}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.x64:

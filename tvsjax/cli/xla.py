@@ -1,6 +1,7 @@
-"""XLA's CPU code-generation defaults of the application entry points (the `tvsjax` command
-and the test session): `apply_xla_cpu_defaults` edits the `XLA_FLAGS` environment variable, so
-it lives here, at the entry point, and the library never calls it."""
+"""XLA's CPU settings of the application entry points (the `tvsjax` command and the test
+session): `apply_xla_cpu_defaults` (code generation) and `apply_cpu_devices` (one CPU device per
+core) edit the `XLA_FLAGS` environment variable, so they live here, at the entry point, and the
+library never calls them."""
 
 from __future__ import annotations
 
@@ -40,3 +41,51 @@ def apply_xla_cpu_defaults() -> tuple[str, ...]:
     if added:
         os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
     return added
+
+
+CPU_DEVICES_ENV = "TVSJAX_CPU_DEVICES"
+"""Environment variable: how many CPU devices the entry points create (a positive integer;
+default one per usable core, at most `MAX_CPU_DEVICES`; "1" = XLA's single CPU device)."""
+
+MAX_CPU_DEVICES = 16
+_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def cpu_device_count() -> int:
+    """The CPU device count `apply_cpu_devices` asks for: `CPU_DEVICES_ENV` if set, else the
+    cores this process may run on (`os.sched_getaffinity`), at most `MAX_CPU_DEVICES`.
+    Raises ValueError for a value that is not a positive integer."""
+    raw = os.environ.get(CPU_DEVICES_ENV, "").strip()
+    if raw:
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"{CPU_DEVICES_ENV} must be a positive integer, got {raw!r}")
+        return n
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_CPU_DEVICES))
+
+
+def apply_cpu_devices(n: int | None = None) -> int:
+    """Ask XLA for `n` CPU devices (default `cpu_device_count()`) by adding
+    `--xla_force_host_platform_device_count` to `XLA_FLAGS` (entry points only, before JAX's
+    first computation; a count the caller already put in `XLA_FLAGS` wins). Batches are then
+    split over the devices (`tvsjax.devices`): XLA runs one CPU program on about one core, so
+    this is how a batch uses every core (docs/timings.md, session 9). GPUs are unaffected.
+    Returns the count in effect (the caller's, if they set one; 1 if unknown)."""
+    n = cpu_device_count() if n is None else int(n)  # a bad TVSJAX_CPU_DEVICES is refused
+    current = os.environ.get("XLA_FLAGS", "")
+    for part in current.split():
+        if part.startswith(_DEVICE_FLAG + "="):
+            try:
+                return int(part.split("=", 1)[1])
+            except ValueError:
+                return 1
+    if n > 1:
+        os.environ["XLA_FLAGS"] = f"{current} {_DEVICE_FLAG}={n}".strip()
+    return n

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from tvsjax import devices as _devices
 from tvsjax import params as _params
 from tvsjax import simulate as _sim
 from tvsjax.controller import ControllerParams
@@ -66,7 +67,7 @@ def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
         total, terms = _obj.scenario_objective(res, s, w)
         return total, terms, res.kpis, res.status
 
-    total, terms, kpis, status = jax.vmap(one)(scenarios)
+    total, terms, kpis, status = _devices.vmap_sharded(one, scenarios)  # vmap, over devices
     mean = jnp.sum(weights * total) / jnp.maximum(jnp.sum(weights), 1e-12)
     loss = mean
     if cvar_weight:
@@ -145,7 +146,11 @@ def make_step(spec, sim_config: _sim.SimConfig):
     opt = make_optimizer(spec.tune)
 
     def step(theta, opt_state, scenarios, weights, sharpness, update):
-        return _step(theta, opt_state, scenarios, weights, jnp.asarray(sharpness, float),
-                     jnp.asarray(update, bool), sim_config, objective, robust, tune_items)
+        # one input placement for every call (outputs of a step split over several devices
+        # come back replicated over them), so the step compiles once per shape
+        theta, opt_state = _devices.uncommitted((theta, opt_state))
+        out = _step(theta, opt_state, scenarios, weights, jnp.asarray(sharpness, float),
+                    jnp.asarray(update, bool), sim_config, objective, robust, tune_items)
+        return _devices.uncommitted(out)
 
     return opt, step

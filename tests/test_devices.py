@@ -1,0 +1,80 @@
+"""`tvsjax.devices`: a batch split over the local devices (the suite runs with two CPU devices,
+tests/conftest.py). Small functions whose results are exact in float32, so the split and the
+one-device results must be equal, not close."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tvsjax import devices
+
+
+def test_the_suite_has_two_cpu_devices():
+    # conftest asks for two (TVSJAX_TEST_CPU_DEVICES=1 runs the suite on one: skip then)
+    if jax.local_device_count() == 1:
+        pytest.skip("suite run on one device")
+    assert jax.local_device_count() == 2
+
+
+@pytest.mark.parametrize(
+    ("n", "exact", "expected"),
+    [(1, False, 1), (2, False, 2), (3, False, 2), (4, True, 2), (3, True, 1), (5, True, 1)],
+)
+def test_shard_counts_on_two_devices(n, exact, expected):
+    if jax.local_device_count() != 2:
+        pytest.skip("written for two devices")
+    assert devices.n_shards(n, exact=exact) == expected
+
+
+def test_padding_repeats_the_last_element_and_unpad_drops_it():
+    tree = {"a": jnp.arange(3.0), "b": jnp.arange(6).reshape(3, 2), "name": "x"}
+    padded, n = devices.pad_batch(tree, 2)
+    assert n == 3 and padded["name"] == "x"
+    np.testing.assert_array_equal(padded["a"], [0.0, 1.0, 2.0, 2.0])
+    np.testing.assert_array_equal(padded["b"][3], [4, 5])
+    back = devices.unpad(padded, n)
+    np.testing.assert_array_equal(back["b"], tree["b"])
+    same, m = devices.pad_batch(tree, 3)
+    assert m == 3 and same is tree
+
+
+def test_split_batch_equals_vmap_with_gradients_of_closed_over_values():
+    """vmap_sharded(f) == vmap(f), and the gradient of a mean with respect to a value every
+    device closes over is the sum over the devices' slices (not one slice, not twice)."""
+    x = jnp.arange(8.0)  # integers: every sum below is exact in float32
+
+    def loss(w, split):
+        def f(xi):
+            return w * xi + w * w
+
+        out = devices.vmap_sharded(f, x) if split else jax.vmap(f)(x)
+        return jnp.sum(out)
+
+    for split in (False, True):
+        val, g = jax.jit(jax.value_and_grad(loss), static_argnums=1)(jnp.float32(3.0), split)
+        # closed form: sum(3 x + 9) = 3*28 + 72; d/dw = sum(x + 2w) = 28 + 48
+        assert float(val) == 3 * 28 + 72
+        assert float(g) == 28 + 48
+
+
+def test_map_sharded_takes_a_pytree_with_static_leaves():
+    batch = {"v": jnp.arange(4.0), "k": 2.0}
+
+    def local(b):
+        return b["v"] * b["k"]
+
+    shards = devices.n_shards(4, exact=True)
+    out = jax.jit(lambda b: devices.map_sharded(local, {"v": b, "k": 2.0}, shards))(batch["v"])
+    np.testing.assert_array_equal(out, [0.0, 2.0, 4.0, 6.0])
+
+
+def test_uncommitted_gives_host_arrays_with_several_devices():
+    tree = {"a": jnp.ones(3)}
+    out = devices.uncommitted(tree)
+    if jax.local_device_count() == 1:
+        assert out is tree
+    else:
+        assert isinstance(out["a"], np.ndarray)
