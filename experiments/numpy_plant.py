@@ -47,8 +47,11 @@ class NumpyTireModel:
         return a * np.expm1(b * k) + c * np.expm1(d * k)
 
     def forces(self, f, alpha, slip):
+        return self.forces_tan(f, np.tan(alpha), slip)
+
+    def forces_tan(self, f, tan_a, slip):
+        """`tvsjax.tire.forces_at_tan`: the slip angle given by its tangent."""
         kx, mux, muy, c, eta0, fz_n = f["kx"], f["mux"], f["muy"], f["c"], f["eta0"], f["fz_n"]
-        tan_a = np.tan(alpha)
         s_bar, a_bar = kx * slip / (mux * fz_n), c * tan_a / (muy * fz_n)
         k = np.hypot(s_bar, a_bar)
         s = np.where(k <= 2 * math.pi, np.sin(np.minimum(k, 2 * math.pi) / 4) ** 2, 1.0)
@@ -124,26 +127,27 @@ class NumpyPlant:
         i = np.minimum(70.0, root)
         return np.maximum((-0.0987 * i * i + 45.799 * i - 129.65) / 100, 0)
 
-    def tire(self, fz, alpha, slip):
+    def tire(self, fz, tan_a, slip):
         tm = self.tire_model
-        return tm.forces(tm.fits(fz, self.p["mu_road"]), alpha, slip)
+        return tm.forces_tan(tm.fits(fz, self.p["mu_road"]), tan_a, slip)
 
     def slips(self, steer, vx, vy, r, om):
-        """Per-wheel slip angle α, slip ratio S and S's denominator [m/s], each (N, 4)."""
+        """Per-wheel tan α = −v_lat/|v_long| (as `tvsjax.dynamics` computes it, no arctan2),
+        slip ratio S and S's denominator [m/s], each (N, 4)."""
         p = self.p
         vix, viy = vx - r * self.py, vy + r * self.px
         c, s = np.cos(steer), np.sin(steer)
         v_long, v_lat = vix * c + viy * s, -vix * s + viy * c
         a = np.abs(v_long)
         den = np.where(a >= p["v_reg"], a, (v_long**2 + p["v_reg"] ** 2) / (2 * p["v_reg"]))
-        return -np.arctan2(v_lat, den), (p["r_eff"] * om - v_long) / den, den
+        return -v_lat / den, (p["r_eff"] * om - v_long) / den, den
 
     def wheel_forces(self, fz, steer, brake, vx, vy, r, om):
         """Per-wheel (fx, fy, fxb, fyb, t_brake, t_rr), each (N, 4); vx, vy, r are (N, 4)."""
         p = self.p
         c, s = np.cos(steer), np.sin(steer)
-        alpha, slip, _ = self.slips(steer, vx, vy, r, om)
-        fx, fy = self.tire(fz, alpha, slip)
+        tan_a, slip, _ = self.slips(steer, vx, vy, r, om)
+        fx, fy = self.tire(fz, tan_a, slip)
         u = np.clip((np.abs(om) - p["brake_omega_off"]) / p["brake_fade_width"] + 0.5, 0, 1)
         t_b = p["brake_coef"] * np.maximum(brake, 0)[:, None] * np.sign(om) * u * u * (3 - 2 * u)
         t_rr = p["c_rr"] * np.maximum(fz, 0) * p["r_eff"] * np.tanh(om / p["omega_rr"])

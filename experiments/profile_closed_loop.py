@@ -243,27 +243,31 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
         carried=(1, 2, 3, 4, 5),
     )
 
-    def sub(p, st, sw, tq, bp):
-        inp = dyn.PlantInput(steer=sw, torque=tq, brake=bp)
-        return dyn.substep(p, st, inp, steering.wheel_steer(p.steering, sw), h)
+    # the wheel angles and their cos/sin are computed once per step (`dynamics.step`), outside
+    # the substeps: here too (not carried, so invariant across the timing loop, as in a step)
+    angles = jax.jit(jax.vmap(lambda p, sw: dyn.WheelAngles.of(
+        steering.wheel_steer(p.steering, sw))))(pp, steer_wheel)  # fmt: skip
+
+    def sub(p, st, ang, tq, bp):
+        inp = dyn.PlantInput(steer=0.0, torque=tq, brake=bp)  # the steer enters through ang
+        return dyn.substep(p, st, inp, ang, h)
 
     sub_row = _stage(
         f"plant: one substep (x{n_sub})",
         jax.vmap(sub),
-        (pp, ps, steer_wheel, torque, brake_p),
+        (pp, ps, angles, torque, brake_p),
         batch,
         repeats,
         scale=n_sub,
-        carried=(1, 2, 3, 4),
+        carried=(1, 3, 4),
     )
 
     # the step's end-of-step part (`dynamics.step_output`) alone, on one substep's outputs
-    def sub_out(p, st, sw, tq, bp):
-        inp = dyn.PlantInput(steer=sw, torque=tq, brake=bp)
-        w4 = steering.wheel_steer(p.steering, sw)
-        return (w4, *dyn.substep(p, st, inp, w4, h))
+    def sub_out(p, st, ang, tq, bp):
+        inp = dyn.PlantInput(steer=0.0, torque=tq, brake=bp)
+        return (ang, *dyn.substep(p, st, inp, ang, h))
 
-    w4, ps1, extra1 = jax.jit(jax.vmap(sub_out))(pp, ps, steer_wheel, torque, brake_p)
+    w4, ps1, extra1 = jax.jit(jax.vmap(sub_out))(pp, ps, angles, torque, brake_p)
     out_row = _stage(
         "plant: end-of-step outputs",
         jax.vmap(lambda p, st, new, ex, w: dyn.step_output(p, st, new, ex, w, period)),

@@ -81,9 +81,10 @@ y_{n+1} = y_n + \tfrac32hk_1 + \tfrac12hk_2,$$
 with $J = \partial f/\partial y$ the Jacobian of the tire, brake, rolling-resistance, drag and
 Coriolis terms at fixed loads and motor torques (`linearise`). Each wheel's tire force
 depends on the velocity states only through its slip angle and slip ratio, so $J$ comes from
-the tire's partials $\partial(F_x, F_y)/\partial(\alpha, S)$ (two forward-mode tangents of
-`tire.forces_at`, the load fits evaluated once per substep) chained with the kinematic partials
-$\partial(\alpha, S)/\partial(v_x, v_y, r, \omega_i)$ (four tangents of the cheap kinematics;
+the tire's partials $\partial(F_x, F_y)/\partial(\tan\alpha, S)$ (two forward-mode tangents
+of `tire.forces_at_tan`, the load fits evaluated once per substep; the plant passes
+$\tan\alpha = -v_{lat}/|v_{long}|$ itself, no arctan2) chained with the kinematic partials
+$\partial(\tan\alpha, S)/\partial(v_x, v_y, r, \omega_i)$ (four tangents of the cheap kinematics;
 each wheel depends only on its own ω, so one tangent gives all four diagonal entries), assembled
 into 7×7 in arrow form and solved by a Schur complement for both stages. Why: no explicit
 method is usable (above); the linearly implicit schemes need no Newton iteration (fixed cost,
@@ -181,6 +182,7 @@ __all__ = [
     "RPM_KNEE",
     "RPM_MAX",
     "Ros2",
+    "WheelAngles",
     "WheelForces",
     "brake_fade",
     "energy_flows",
@@ -550,6 +552,23 @@ def brake_fade(params: PlantParams, omega: ArrayLike) -> Array:
     return jnp.sign(omega) * _smoothstep(u)
 
 
+class WheelAngles(eqx.Module):
+    """The wheel angles θ (4,) [rad] of one step (> 0 steers right) with their cosine and sine,
+    computed once per controller period (`step`): the steer is held over the period, and XLA's
+    CPU backend evaluates sin and cos by scalar library calls (~3.6 ns an element, ten times an
+    exp) and recomputed them inside every fusion of every substep that used them (docs/
+    timings.md, session 9)."""
+
+    angle: Array
+    cos: Array
+    sin: Array
+
+    @classmethod
+    def of(cls, angle: ArrayLike) -> WheelAngles:
+        angle = jnp.asarray(angle)
+        return cls(angle=angle, cos=jnp.cos(angle), sin=jnp.sin(angle))
+
+
 class _Wheel(eqx.Module):
     """Per-wheel quantities (each (4,), or (4 directions, 4 wheels) for their partials)."""
 
@@ -561,19 +580,32 @@ class _Wheel(eqx.Module):
     t_rr: Array
 
 
-def _kinematics4(params, steer, vx4, vy4, r4, om):
-    """Slip angle and slip ratio of each wheel (`kinematics.wheel_slip`'s formulas, TVS_SPEC
-    3); wheel i depends on (vx4[i], vy4[i], r4[i], om[i]) only."""
+def _contact4(params, steer: WheelAngles, vx4, vy4, r4, om):
+    """Lateral contact-point velocity v_lat [m/s], the slip denominator |v_long| (regularised,
+    > 0) and the slip ratio of each wheel (`kinematics.wheel_slip`'s formulas, TVS_SPEC 3);
+    wheel i depends on (vx4[i], vy4[i], r4[i], om[i]) only."""
     px, py = params.geometry.positions()
     vix = vx4 - r4 * py
     viy = vy4 + r4 * px
-    c, s = jnp.cos(steer), jnp.sin(steer)
+    c, s = steer.cos, steer.sin
     v_long = vix * c + viy * s
     v_lat = -vix * s + viy * c
     den = smooth_abs(v_long, params.v_reg)
-    alpha = -jnp.arctan2(v_lat, den)
     slip = (params.r_eff * om - v_long) / den
-    return alpha, slip
+    return v_lat, den, slip
+
+
+def _kinematics4(params, steer, vx4, vy4, r4, om):
+    """Slip angle α = −arctan2(v_lat, |v_long|) [rad] and slip ratio of each wheel."""
+    v_lat, den, slip = _contact4(params, steer, vx4, vy4, r4, om)
+    return -jnp.arctan2(v_lat, den), slip
+
+
+def _tan_slip4(params, steer, vx4, vy4, r4, om):
+    """tan α = −v_lat/|v_long| (exact: the denominator is > 0) and the slip ratio of each
+    wheel, what the tire needs (`tire.forces_at_tan`), without the arctan2."""
+    v_lat, den, slip = _contact4(params, steer, vx4, vy4, r4, om)
+    return -v_lat / den, slip
 
 
 def _resisting(params, fz, p_brake, om):
@@ -583,16 +615,17 @@ def _resisting(params, fz, p_brake, om):
     return t_brake, t_rr
 
 
-def _wheel(fx, fy, steer, t_brake, t_rr) -> _Wheel:
-    c, s = jnp.cos(steer), jnp.sin(steer)
+def _wheel(fx, fy, steer: WheelAngles, t_brake, t_rr) -> _Wheel:
+    c, s = steer.cos, steer.sin
     return _Wheel(
         fx=fx, fy=fy, fxb=fx * c - fy * s, fyb=fx * s + fy * c, t_brake=t_brake, t_rr=t_rr
     )
 
 
 def _wheel_forces(params, fz, steer, p_brake, vx4, vy4, r4, om):
-    """Forces and resisting torques of each wheel, and (alpha, slip); wheel i depends on
-    (vx4[i], vy4[i], r4[i], om[i]) only."""
+    """Forces and resisting torques of each wheel, and (alpha, slip), at the wheel angles
+    `steer` (4,) [rad]; wheel i depends on (vx4[i], vy4[i], r4[i], om[i]) only."""
+    steer = WheelAngles.of(steer)
     alpha, slip = _kinematics4(params, steer, vx4, vy4, r4, om)
     fx, fy = tire_forces(params.tire, fz, alpha, slip, params.mu_road)
     return _wheel(fx, fy, steer, *_resisting(params, fz, p_brake, om)), (alpha, slip)
@@ -649,12 +682,12 @@ def motor_stage(params: PlantParams, state: PlantState, torque: Array, h) -> Mot
 class WheelForces(eqx.Module):
     """The wheel-force model of one substep: the loads `fz` (4,) [N] are fixed in it, so the
     tire's load-dependent fits (`tire.LoadFits`) are evaluated once and reused for every
-    velocity state the integrator asks for. `steer` (4,) [rad] wheel angles, `p_brake` [MPa]."""
+    velocity state the integrator asks for. `steer` the `WheelAngles`, `p_brake` [MPa]."""
 
     params: PlantParams
     fz: Array
     fits: _tire.LoadFits
-    steer: Array
+    steer: WheelAngles
     p_brake: Array
 
     @classmethod
@@ -669,8 +702,8 @@ class WheelForces(eqx.Module):
         """Per-wheel forces and resisting torques at the velocity vector y (7,)."""
         ones4 = jnp.ones(4, dtype=y.dtype)
         p = self.params
-        alpha, slip = _kinematics4(p, self.steer, y[0] * ones4, y[1] * ones4, y[2] * ones4, y[3:])
-        fx, fy = _tire.forces_at(self.fits, alpha, slip)
+        tan_a, slip = _tan_slip4(p, self.steer, y[0] * ones4, y[1] * ones4, y[2] * ones4, y[3:])
+        fx, fy = _tire.forces_at_tan(self.fits, tan_a, slip)
         return _wheel(fx, fy, self.steer, *_resisting(p, self.fz, self.p_brake, y[3:]))
 
 
@@ -680,14 +713,15 @@ def linearise(
     """f(y0) and W, the Jacobian of the tire, brake, rolling-resistance, drag and Coriolis
     terms at fixed loads and motor torques (module docstring, Integration scheme).
 
-    Per wheel the tire force depends on the velocity states only through (α, S): the tire's
-    partials ∂(F_x, F_y)/∂(α, S) come from two forward-mode tangents of `tire.forces_at` (the
-    fits reused), the kinematic partials ∂(α, S)/∂(v_x, v_y, r, ω_i) from four tangents of
-    the cheap kinematics, and the chain rule joins them. Guard: a positive wheel diagonal d (tire
-    past its peak) is replaced by −d, so I − γhW stays regular and the wheel's stage is damped,
-    and the entry is floored at `params.spin_floor` times the secant spin stiffness (F_x/S
-    instead of ∂F_x/∂S; at |S| < 1e-4 the tangent, equal to it there to O(S)), which the
-    tangent does not give at the force peak itself (module docstring: fuzz case 60301). The
+    Per wheel the tire force depends on the velocity states only through (tan α, S): the tire's
+    partials ∂(F_x, F_y)/∂(tan α, S) come from two forward-mode tangents of
+    `tire.forces_at_tan` (the fits reused), the kinematic partials ∂(tan α, S)/∂(v_x, v_y, r,
+    ω_i) from four tangents of the cheap kinematics, and the chain rule joins them. Guard: a
+    positive wheel diagonal d (tire past its peak) is replaced by −d, so I − γhW stays regular
+    and the wheel's stage is damped, and the entry is floored at `params.spin_floor` times the
+    secant spin stiffness (F_x/S instead of ∂F_x/∂S; at |S| < 1e-4 the tangent, equal to it
+    there to O(S)), which the tangent does not give at the force peak itself (module
+    docstring: fuzz case 60301). The
     correction to W that the guard and the floor make is held constant under differentiation
     (as the mirror's always was): where it acts, the derivative is that of the map with the
     correction frozen.
@@ -715,13 +749,15 @@ def linearise(
     prim = (y0[0] * ones4, y0[1] * ones4, y0[2] * ones4, om)
 
     def kin(vx4, vy4, r4, om_):
-        return _kinematics4(p, forces.steer, vx4, vy4, r4, om_)
+        return _tan_slip4(p, forces.steer, vx4, vy4, r4, om_)
 
-    (alpha, slip), kin_lin = jax.linearize(kin, *prim)
+    (tan_a, slip), kin_lin = jax.linearize(kin, *prim)
     eye = jnp.eye(4, dtype=dt)
-    d_alpha, d_slip = jax.vmap(kin_lin)(*(eye[:, j : j + 1] * ones4 for j in range(4)))
-    (fx, fy), tire_lin = jax.linearize(lambda a, s: _tire.forces_at(forces.fits, a, s), alpha, slip)
-    fx_a, fy_a = tire_lin(ones4, zeros4)
+    d_tan, d_slip = jax.vmap(kin_lin)(*(eye[:, j : j + 1] * ones4 for j in range(4)))
+    (fx, fy), tire_lin = jax.linearize(
+        lambda t, s: _tire.forces_at_tan(forces.fits, t, s), tan_a, slip
+    )
+    fx_a, fy_a = tire_lin(ones4, zeros4)  # per unit tan α
     fx_s, fy_s = tire_lin(zeros4, ones4)
     (t_brake, t_rr), (dtb, dtrr) = jax.jvp(
         lambda o: _resisting(p, forces.fz, forces.p_brake, o), (om,), (ones4,)
@@ -729,9 +765,9 @@ def linearise(
     w0 = _wheel(fx, fy, forces.steer, t_brake, t_rr)
 
     sg = jax.lax.stop_gradient if frozen else (lambda x: x)
-    cs, sn = jnp.cos(forces.steer), jnp.sin(forces.steer)
-    dfx = sg(fx_a * d_alpha + fx_s * d_slip)  # (4 directions, 4 wheels)
-    dfy = sg(fy_a * d_alpha + fy_s * d_slip)
+    cs, sn = forces.steer.cos, forces.steer.sin
+    dfx = sg(fx_a * d_tan + fx_s * d_slip)  # (4 directions, 4 wheels)
+    dfy = sg(fy_a * d_tan + fy_s * d_slip)
     on_spin = jnp.zeros((4, 1), dtype=dt).at[3].set(1.0)
     dtb, dtrr = sg(on_spin * dtb), sg(on_spin * dtrr)
     # guard: a wheel whose own-spin derivative is positive (tire past its peak) gets a modified
@@ -795,14 +831,15 @@ class EnergyFlows(eqx.Module):
 
 
 def energy_flows(
-    params: PlantParams, steer, y0: Array, y1: Array, inc: Increment, motor: MotorOutput
+    params: PlantParams, steer: WheelAngles, y0: Array, y1: Array, inc: Increment,
+    motor: MotorOutput,
 ) -> EnergyFlows:
     p = params
     px, py = p.geometry.positions()
     w1 = inc.applied
     ya = 0.5 * (y0 + y1)
     vxa, vya, ra, oma = ya[0], ya[1], ya[2], ya[3:]
-    c, s = jnp.cos(steer), jnp.sin(steer)
+    c, s = steer.cos, steer.sin
     vix, viy = vxa - ra * py, vya + ra * px
     v_long, v_lat = vix * c + viy * s, -vix * s + viy * c
     p_slip = w1.fx * (p.r_eff * oma - v_long) - w1.fy * v_lat
@@ -832,8 +869,9 @@ def pose_update(state: PlantState, y0: Array, y1: Array, h):
     return x1, yy1, psi1
 
 
-def substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer, h):
-    """One implicit substep of h [s] of one vehicle, with the wheel angles `steer` (4,) [rad].
+def substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer: WheelAngles, h):
+    """One implicit substep of h [s] of one vehicle, with the wheel angles `steer`
+    (`WheelAngles`).
 
     Stages, in order (compare mjx `forward`, diffrax `step`):
 
@@ -917,7 +955,7 @@ def step(
     """
     p = params
     h = jnp.asarray(dt, dtype=state.vx.dtype) / p.n_substeps
-    steer = wheel_steer(p.steering, inputs.steer)
+    steer = WheelAngles.of(wheel_steer(p.steering, inputs.steer))  # once per step
 
     def body(st, _):
         return substep(p, st, inputs, steer, h)
@@ -928,11 +966,11 @@ def step(
 
 
 def step_output(
-    params: PlantParams, state: PlantState, new: PlantState, last: dict, steer: Array, dt_
+    params: PlantParams, state: PlantState, new: PlantState, last: dict, steer: WheelAngles, dt_
 ) -> PlantOutput:
     """The end-of-step part of `step`: its `PlantOutput` from the states before (`state`) and
     after (`new`) the step of `dt_` [s], the last substep's per-wheel outputs `last` (the dict
-    `substep` returns) and the wheel angles `steer` (4,) [rad]; powers are step means."""
+    `substep` returns) and the `WheelAngles` `steer`; powers are step means."""
     p = params
     # end-of-step kinematics (slip angle and ratio at the new state, as the sensors see them)
     ones4 = jnp.ones(4, dtype=new.vx.dtype)
@@ -943,7 +981,7 @@ def step_output(
         slip=slip,
         fx=last["fx"],
         fy=last["fy"],
-        steer=steer,
+        steer=steer.angle,
         omega_m=p.gear * new.omega,
         motor_torque=last["motor_torque"],
         wheel_torque=last["wheel_torque"],

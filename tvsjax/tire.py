@@ -385,15 +385,14 @@ class _Slip(eqx.Module):
     eta0: Array
 
 
-def _normalise_fits(f: LoadFits, alpha, slip) -> _Slip:
-    tan_a = jnp.tan(alpha)
+def _normalise_fits(f: LoadFits, tan_a, slip) -> _Slip:
     s_bar = f.kx * slip / (f.mux * f.fz_n)
     a_bar = f.c * tan_a / (f.muy * f.fz_n)
     return _Slip(f.fz_pos, f.fz_n, f.kx, f.mux, f.muy, f.c, tan_a, s_bar, a_bar, f.eta0)
 
 
 def _normalise(params, fz, alpha, slip, mu_road) -> _Slip:
-    return _normalise_fits(load_fits(params, fz, mu_road), alpha, slip)
+    return _normalise_fits(load_fits(params, fz, mu_road), jnp.tan(alpha), slip)
 
 
 def combined_slip(
@@ -407,7 +406,16 @@ def combined_slip(
 def forces_at(fits: LoadFits, alpha: ArrayLike, slip: ArrayLike) -> tuple[Array, Array]:
     """`tire_forces` at loads whose `LoadFits` are given (the same operations, so the same
     values): `(fx, fy)` [N] for slip angle `alpha` [rad] and slip ratio `slip` [-]."""
-    n = _normalise_fits(fits, alpha, slip)
+    return forces_at_tan(fits, jnp.tan(jnp.asarray(alpha)), slip)
+
+
+def forces_at_tan(fits: LoadFits, tan_alpha: ArrayLike, slip: ArrayLike) -> tuple[Array, Array]:
+    """`forces_at` with the slip angle given by its tangent `tan_alpha` [-] (the model uses α
+    only through tan α, TVS_SPEC 4). The plant's kinematics give tan α = −v_lat/|v_long|
+    directly, which saves an arctan2 and a tan per wheel and force evaluation: XLA's CPU
+    backend evaluates both by scalar library calls (measured ~17 and ~10 ns an element, against
+    0.3 ns for exp; docs/timings.md, session 9)."""
+    n = _normalise_fits(fits, tan_alpha, slip)
     k = safe_norm(n.s_bar, n.a_bar)
     excess, s = _eta_excess(n.eta0, k)
     eta = n.eta0 + excess
