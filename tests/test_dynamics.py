@@ -433,3 +433,27 @@ def test_euler_is_first_order_close_to_ros2():
     euler = SIM(D.PlantParams.per22(integrator="euler"), D.PlantState.at_rest(), u, DT)[0]
     assert float(euler.vx) == pytest.approx(float(ros2.vx), rel=0.01)
     assert float(euler.vx) != float(ros2.vx)
+
+
+def test_tangent_kinematics_equal_tan_of_the_slip_angle():
+    """The substep gives the tire tan α = −v_lat/|v_long| (`_tan_slip4`) instead of
+    α = −arctan2(v_lat, |v_long|) (`_kinematics4`, the sensors' α); closed form:
+    tan(−arctan2(y, x)) = −y/x for x > 0, the regularised denominator being >= v_reg/2 > 0.
+    Random states incl. standstill, reversing and large steer; float32 rounding only."""
+    p = D.PlantParams.per22()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        vx, vy, r = rng.uniform(-3, 30), rng.uniform(-3, 3), rng.uniform(-2, 2)
+        if rng.random() < 0.3:
+            vx, vy, r = 1e-4 * vx, 1e-4 * vy, 1e-3 * r  # near standstill
+        om = jnp.asarray(rng.uniform(-5, 100, 4), jnp.float32)
+        ang = D.WheelAngles.of(jnp.asarray(rng.uniform(-0.5, 0.5, 4), jnp.float32))
+        ones = jnp.ones(4, jnp.float32)
+        args = (p, ang, vx * ones, vy * ones, r * ones, om)
+        alpha, slip = D._kinematics4(*args)
+        tan_a, slip2 = D._tan_slip4(*args)
+        np.testing.assert_array_equal(slip, slip2)
+        # compared as angles (well conditioned also where |α| nears π/2): a few float32 ulps
+        # of π/2 (1.2e-7 each)
+        np.testing.assert_allclose(np.arctan(np.asarray(tan_a, np.float64)), alpha, rtol=0,
+                                   atol=5e-7)

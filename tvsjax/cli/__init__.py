@@ -24,7 +24,7 @@ CPU devices: `main` also asks XLA for one CPU device per usable core (at most 16
 apply_cpu_devices`), and batched simulations and tuning minibatches are split over them
 (`tvsjax.devices`): one XLA CPU program runs on about one core, so this is what makes a batch
 use the machine (about 2× at batch 1024 on 2 cores). Results agree with the one-device run to
-float32 rounding (~1e-5 relative on KPIs), not bit for bit.
+float32 rounding (~2e-5 relative on KPIs), not bit for bit.
 """
 
 from __future__ import annotations
