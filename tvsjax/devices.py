@@ -5,8 +5,8 @@ sees more than one local device of its default backend (several GPUs; or several
 which the `tvsjax` command creates, one per usable core, `tvsjax.cli.xla.apply_cpu_devices`),
 the batch is split along its leading axis with `jax.shard_map` and each device runs the same
 vmapped program on its slice: no communication inside the closed loop, a reduction (a mean
-loss, its gradient) only at the end. With one device (the library's default on CPU, and the
-test suite's) nothing changes: the functions below return the plain vmap.
+loss, its gradient) only at the end. With one device (the library's default on CPU) nothing
+changes: the functions below return the plain vmap. The test suite runs on two CPU devices.
 
 Why: XLA runs one CPU program on about one core (the elementwise kernels of a closed loop are
 too small for its intra-op thread pool), so on the 2-core development machine the closed loop
