@@ -29,8 +29,10 @@ apply_xla_cpu_defaults()
 # makes on a 2-core machine (`tvsjax.cli.xla.apply_cpu_devices`): batched simulations and
 # tuning minibatches of even size are then split over two devices (`tvsjax.devices`), so the
 # suite runs the sharded programs users run. Fixed at 2, not one per core, so the suite
-# computes the same on every machine. TVSJAX_TEST_CPU_DEVICES=1 runs it on one device.
-apply_cpu_devices(int(os.environ.get("TVSJAX_TEST_CPU_DEVICES", "2")))
+# computes the same on every machine. TVSJAX_TEST_CPU_DEVICES=1 runs it on one device (the
+# count is also handed to the CLI subprocesses through TVSJAX_CPU_DEVICES).
+os.environ["TVSJAX_CPU_DEVICES"] = os.environ.get("TVSJAX_TEST_CPU_DEVICES", "2")
+apply_cpu_devices(int(os.environ["TVSJAX_CPU_DEVICES"]))
 
 # Test session only (never the CLI): LLVM optimisation level 0 in XLA's CPU backend. The suite's
 # time is mostly compilation (docs/timings.md), and level 0 skips LLVM's optimisation passes.
