@@ -40,6 +40,7 @@ from tvsjax import simulate as sim
 from tvsjax._io import write_json
 from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults
 from tvsjax.controller import Allocation
+from tvsjax.devices import n_shards
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -96,8 +97,9 @@ def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE, 
                 runs[d].append(time.perf_counter() - t0)
         for d in devices:
             run_s = statistics.median(runs[d])
-            used = 1 if allocation == Allocation.EXACT else (
-                jax.local_device_count() if d is None else min(d, jax.local_device_count()))
+            # the count simulate_batch uses (its own rule: batch 1 runs on one device)
+            used = 1 if allocation == Allocation.EXACT else n_shards(b, exact=False)
+            used = used if d is None else min(used, d)
             row = {
                 "batch": b,
                 "devices": used,
