@@ -150,6 +150,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from tvsjax import surface as _surface
 from tvsjax import tire as _tire
 from tvsjax._errors import UserError
 from tvsjax._numerics import safe_sqrt, smooth_abs
@@ -165,7 +166,7 @@ from tvsjax.integrators import (  # re-exported: PlantParams(integrator=Ros2(...
 )
 from tvsjax.kinematics import V_REG, Geometry
 from tvsjax.steering import SteeringParams, wheel_steer
-from tvsjax.surface import Surface, road_scales
+from tvsjax.surface import Surface
 from tvsjax.tire import TireParams, tire_forces
 
 __all__ = [
@@ -182,6 +183,7 @@ __all__ = [
     "RPM_KNEE",
     "RPM_MAX",
     "Ros2",
+    "SubstepLoads",
     "WheelAngles",
     "WheelForces",
     "brake_fade",
@@ -198,6 +200,7 @@ __all__ = [
     "step",
     "step_output",
     "substep",
+    "substep_loads",
     "wheel_loads",
 ]
 
@@ -707,6 +710,46 @@ class WheelForces(eqx.Module):
         return _wheel(fx, fy, self.steer, *_resisting(p, self.fz, self.p_brake, y[3:]))
 
 
+class SubstepLoads(eqx.Module):
+    """What a substep's wheel forces take from its start state alone (`substep_loads`): the
+    wheel loads `fz` (4,) [N] from the lagged accelerations (module docstring, Loads), the
+    tire's cornering stiffness `c` = C(F_z) (4,) [N/rad] (TVS_SPEC 4, a PCHIP), and the road
+    patches' `coverage` (N_PATCHES, 4) of the wheels' contact points at the start pose
+    (`surface.coverage`). `fits` makes the tire's
+    `LoadFits` from them: exactly `tire.load_fits` at the road scales `surface.road_scales`
+    gives at that pose.
+
+    `step` computes them at the end of each substep for the next one and carries them through
+    its substep scan. Why: XLA's CPU backend fuses cheap elementwise work into every consumer,
+    and so recomputed the patch coverage and the PCHIP inside each of the ~6 fusions of a
+    substep that read the road scales and load fits (~4 900 of a substep's ~16 000 FLOPs,
+    docs/timings.md, session 10). A loop-carried array is stored once, and each of its
+    elements here is one wheel's (or one patch and wheel's) own value, so nothing is computed
+    twice; what the consumers still recompute (the blend over the patches, the load fits'
+    short polynomials) is cheap. The same operations on the same values: the results are bit
+    for bit those of computing everything at the start of each substep (measured)."""
+
+    fz: Array
+    c: Array
+    coverage: Array
+
+    def fits(self, params: PlantParams) -> _tire.LoadFits:
+        """The tire's `LoadFits` at these loads on the road under the wheels."""
+        p = params
+        mu, stiff = _surface.blend(p.surface, self.coverage)
+        return _tire.load_fits(p.tire, self.fz, p.mu_road * mu, stiff, self.c)
+
+
+def substep_loads(params: PlantParams, state: PlantState) -> SubstepLoads:
+    """`SubstepLoads` of a substep that starts at `state` (module docstring, Loads; TVS_SPEC 4
+    for the fits, `tvsjax.surface` for the road)."""
+    p = params
+    fz = wheel_loads(p, state.vx, state.ax, state.ay)
+    c = _tire.cornering_stiffness(p.tire, fz)
+    gx, gy = _surface.wheel_ground_positions(p.geometry, state.x, state.y, state.psi)
+    return SubstepLoads(fz=fz, c=c, coverage=_surface.coverage(p.surface, gx, gy))
+
+
 def linearise(
     params: PlantParams, forces: WheelForces, y0: Array, t_wheel: Array, frozen: bool = False
 ) -> Linearisation:
@@ -869,15 +912,20 @@ def pose_update(state: PlantState, y0: Array, y1: Array, h):
     return x1, yy1, psi1
 
 
-def substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer: WheelAngles, h):
+def substep(
+    params: PlantParams, state: PlantState, inputs: PlantInput, steer: WheelAngles, h,
+    loads: SubstepLoads | None = None,
+):  # fmt: skip
     """One implicit substep of h [s] of one vehicle, with the wheel angles `steer`
     (`WheelAngles`).
 
     Stages, in order (compare mjx `forward`, diffrax `step`):
 
-    1. `wheel_loads` from the lagged accelerations (module docstring, Loads);
+    1. `substep_loads`: the wheel loads from the lagged accelerations (module docstring,
+       Loads) and the tire's load fits on the road under each wheel, once for the substep
+       (`loads`, when given, must be `substep_loads(params, state)`: `step` carries them);
     2. `motor_stage`: limits, lag and gearbox;
-    3. `WheelForces.at_loads`: the tire's load fits, once for the substep;
+    3. `WheelForces`: the wheel-force model at those loads;
     4. `linearise`: f(y0) and W;
     5. `params.integrator.step` (`Ros2` by default): the velocity increment and the forces it
        applied;
@@ -888,10 +936,10 @@ def substep(params: PlantParams, state: PlantState, inputs: PlantInput, steer: W
     p = params
     px, py = p.geometry.positions()
     y0 = jnp.concatenate([jnp.stack([state.vx, state.vy, state.r]), state.omega])
-    fz = wheel_loads(p, state.vx, state.ax, state.ay)
+    loads = substep_loads(p, state) if loads is None else loads
+    fz = loads.fz
     motor = motor_stage(p, state, inputs.torque, h)
-    road = road_scales(p.surface, p.mu_road, p.geometry, state.x, state.y, state.psi)
-    forces = WheelForces.at_loads(p, fz, steer, inputs.brake, road)
+    forces = WheelForces(params=p, fz=fz, fits=loads.fits(p), steer=steer, p_brake=inputs.brake)
     lin = linearise(p, forces, y0, motor.t_wheel, p.integrator.frozen_jacobian)
 
     def rates(dy):
@@ -957,10 +1005,13 @@ def step(
     h = jnp.asarray(dt, dtype=state.vx.dtype) / p.n_substeps
     steer = WheelAngles.of(wheel_steer(p.steering, inputs.steer))  # once per step
 
-    def body(st, _):
-        return substep(p, st, inputs, steer, h)
+    def body(carry, _):  # the next substep's loads carried: computed once (`SubstepLoads`)
+        st, loads = carry
+        new, extra = substep(p, st, inputs, steer, h, loads)
+        return (new, substep_loads(p, new)), extra
 
-    new, extras = jax.lax.scan(body, state, None, length=p.n_substeps)
+    init = (state, substep_loads(p, state))
+    (new, _), extras = jax.lax.scan(body, init, None, length=p.n_substeps)
     last = jax.tree_util.tree_map(lambda a: a[-1], extras)
     return new, step_output(p, state, new, last, steer, p.n_substeps * h)
 

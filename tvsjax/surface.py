@@ -211,7 +211,13 @@ def scales_at(surface: Surface, gx: ArrayLike, gy: ArrayLike) -> tuple[Array, Ar
 
     Patches are laid in slot order over the per-wheel base values (a later patch covers an
     earlier one): value ← value·(1 − c) + patch·c with c the patch's coverage."""
-    cov = coverage(surface, gx, gy)
+    return blend(surface, coverage(surface, gx, gy))
+
+
+def blend(surface: Surface, cov: Array) -> tuple[Array, Array]:
+    """(friction, stiffness) scales from the patch coverage `cov` (N_PATCHES, *points) of
+    `coverage`, laid as `scales_at` says (its second half; the plant computes the coverage
+    once per substep and blends where it needs the scales, `dynamics.SubstepLoads`)."""
     mu, st = surface.mu, surface.stiffness
     for i in range(N_PATCHES):
         c = cov[i]

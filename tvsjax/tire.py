@@ -354,17 +354,20 @@ class LoadFits(eqx.Module):
 
 
 def load_fits(params: TireParams, fz: ArrayLike, mu_road: ArrayLike = 1.0,
-              stiffness_scale: ArrayLike | None = None) -> LoadFits:  # fmt: skip
+              stiffness_scale: ArrayLike | None = None,
+              cornering: ArrayLike | None = None) -> LoadFits:  # fmt: skip
     """`LoadFits` of the loads `fz` [N] on a road of friction scale `mu_road` and (road
     surface, `tvsjax.surface`) stiffness scale `stiffness_scale` on C and k_x alike (None: 1;
-    equal scaling leaves η0 = C·μ_x/(k_x·μ_y) unchanged)."""
+    equal scaling leaves η0 = C·μ_x/(k_x·μ_y) unchanged). `cornering`: C(F_z) [N/rad] when
+    the caller has it already (it must be `cornering_stiffness(params, fz)`, before the
+    stiffness scale; the plant computes it once per substep, `dynamics.SubstepLoads`)."""
     fz = jnp.asarray(fz)
     fz_pos = jnp.maximum(fz, 0.0)
     fz_n = jnp.maximum(fz, FZ_FLOOR)
     kx_ = kx(params, fz)
     mux_ = mux(params, fz) * mu_road
     muy_ = muy(params, fz) * mu_road
-    c_ = cornering_stiffness(params, fz)
+    c_ = cornering_stiffness(params, fz) if cornering is None else jnp.asarray(cornering)
     if stiffness_scale is not None:
         kx_ = kx_ * stiffness_scale
         c_ = c_ * stiffness_scale
