@@ -131,14 +131,12 @@ def test_resume_refuses_another_jobs_checkpoint(uninterrupted, tmp_path):
         tune.run(small_spec(seed=4), tmp_path, progress=False, resume=True)
 
 
-def test_default_job_gradient_matches_finite_differences_and_reaches_every_group(x64):
-    """The tuning loss's reverse-mode gradient on the default job's own binding scenarios (high
-    steer; low grip) with the smooth yaw saturation it trains with (`tune.sharpness_start`),
-    shortened to 1.5 s: (1) every default group gets a non-zero gradient; (2) it matches a
-    float64 central difference of the loss along a random direction (relative 1e-4; measured
-    8e-9 at h = 1e-5). One program for both checks (they were two float32/float64 tests on
-    different jobs, ~70 s of compilation each)."""
+def _default_job_case(gradient):
+    """(spec, loss-and-gradient function, θ, scenarios, weights) of the default job shortened to
+    1.5 s, on its two binding scenarios (high steer; low grip), with `tune.gradient`; the same
+    compiled program for every call with the same `gradient` (and float mode)."""
     doc = tomllib.loads(tune.DEFAULT_TOML)
+    doc["tune"]["gradient"] = gradient
     doc["simulation"]["duration"] = 1.5
     for part in ("train", "heldout"):
         for t in doc[part]:
@@ -151,7 +149,18 @@ def test_default_job_gradient_matches_finite_differences_and_reaches_every_group
     names = job.names
     pick = [names.index(n) for n in names if "16" in n or "lowgrip" in n][:2]
     assert len(pick) == 2, names
-    sc, w = tune._take(job.scenarios, pick), jnp.ones(len(pick))
+    return spec, f, theta, tune._take(job.scenarios, pick), jnp.ones(len(pick))
+
+
+def test_default_job_gradient_matches_finite_differences_and_reaches_every_group(x64):
+    """The tuning loss's reverse-mode gradient on the default job's own binding scenarios (high
+    steer; low grip) with the smooth yaw saturation it trains with (`tune.sharpness_start`),
+    shortened to 1.5 s, with the exact derivative (`tune.gradient = "exact"`; the default,
+    W frozen, is checked against it in the next test): (1) every default group gets a non-zero
+    gradient; (2) it matches a float64 central difference of the loss along a random direction
+    (relative 1e-4; measured 8e-9 at h = 1e-5). One program for both checks (they were two
+    float32/float64 tests on different jobs, ~70 s of compilation each)."""
+    spec, f, theta, sc, w = _default_job_case("exact")
     (loss, _), g = f(theta, sc, w)
     assert np.isfinite(float(loss))
     for group, on in spec.groups.items():
@@ -166,6 +175,29 @@ def test_default_job_gradient_matches_finite_differences_and_reaches_every_group
     fd = (f(plus, sc, w)[0][0] - f(minus, sc, w)[0][0]) / (2 * h)
     ad = sum(float(jnp.sum(g[k] * direction[k])) for k in theta)
     assert ad == pytest.approx(float(fd), rel=1e-4, abs=1e-8)
+
+
+def test_default_gradient_is_the_frozen_jacobian_one_close_to_the_exact_one(x64):
+    """`tune.gradient` defaults to "frozen_jacobian" (W held constant in reverse mode,
+    `tvsjax.tuning.spec.GRADIENTS`): the loss is the same number as with "exact", bit for bit
+    (the forward program only gains stop_gradients), and the gradient is that of the W-method
+    with W frozen, close to the exact one, which the test above checks against finite
+    differences. Bounds from the measurements of this approximation (tests/test_simulate.py's
+    plant-level check: 1.1-4.2 % per component, direction cosine 0.9998): each tuned leaf's
+    gradient within 5 % of its exact one (2-norm), the whole within cosine 0.999."""
+    spec, f_exact, theta, sc, w = _default_job_case("exact")
+    spec_f, f_frozen, _, _, _ = _default_job_case("frozen_jacobian")
+    assert tune.parse_spec(tomllib.loads(tune.DEFAULT_TOML)).tune["gradient"] == "frozen_jacobian"
+    (loss_e, _), g_e = f_exact(theta, sc, w)
+    (loss_f, _), g_f = f_frozen(theta, sc, w)
+    assert float(loss_f) == float(loss_e)
+    for name in spec.names:
+        a, b = np.ravel(g_f[name]), np.ravel(g_e[name])
+        assert np.all(np.isfinite(a)), name
+        assert np.linalg.norm(a - b) <= 0.05 * np.linalg.norm(b) + 1e-9, name
+    va = np.concatenate([np.ravel(g_f[n]) for n in spec.names])
+    vb = np.concatenate([np.ravel(g_e[n]) for n in spec.names])
+    assert float(va @ vb / (np.linalg.norm(va) * np.linalg.norm(vb))) > 0.999
 
 
 def test_cli_show_config_and_errors(tmp_path, capsys):

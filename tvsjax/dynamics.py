@@ -142,6 +142,7 @@ is a named function, and the integration schemes live in `tvsjax.integrators`.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import equinox as eqx
@@ -350,6 +351,16 @@ class PlantParams(eqx.Module):
     def per22(cls, **overrides) -> PlantParams:
         """The PER22 car (TVS_SPEC 1, with the documented [ASSUMED] values); keyword overrides."""
         return cls(**overrides)
+
+    def with_integrator(self, integrator: Integrator | str) -> PlantParams:
+        """These parameters with another `integrator` (an `Integrator` or its configuration
+        name). `integrator` is a static field, which `eqx.tree_at` cannot set, and the
+        constructor's converters expect one car's leaves; this shares the leaves as they are,
+        so it works on batched parameters and under `jit`/`vmap` too (the tuner's
+        `tune.gradient`, `tvsjax.tuning.step`)."""
+        new = copy.copy(self)
+        object.__setattr__(new, "integrator", _as_integrator(integrator))
+        return new
 
     def check(self) -> PlantParams:
         """Eager range check of concrete values (not for use under jit); returns self.

@@ -56,6 +56,16 @@ OBJECTIVE_DEFAULTS = {
 }
 """Objective weights and the fixed targets (`tvsjax.tuning.objective` documents each term)."""
 
+GRADIENTS = {
+    "frozen_jacobian": "the derivative of the plant's W-method with W held constant "
+    "(`Ros2(frozen_jacobian=True)`, `dynamics.linearise`): no second-order AD through the "
+    "tire's tangents; the loss is the same number, its gradient measured 0.2 % (2-norm) off the "
+    "exact one on the scaling benchmark's turns and 1-4 % per component on the plant's "
+    "gradient test, at ~2/3 of the exact gradient's time (docs/timings.md, session 10)",
+    "exact": "the exact derivative of the discrete map that is run (W differentiated too)",
+}
+"""`tune.gradient`: which derivative of the training loss the tuner descends."""
+
 TARGET_KEYS = ("target_understeer", "target_ay", "beta_limit")
 """Objective keys that are targets (job-stated constants), not weights."""
 
@@ -72,6 +82,7 @@ TUNE_DEFAULTS = {
     "sharpness_end": 64.0,
     "cvar_level": 0.1,
     "cvar_weight": 0.0,
+    "gradient": "frozen_jacobian",
 }
 
 DEFAULT_TOML = """\
@@ -89,6 +100,7 @@ sharpness_start = 8.0   # smooth yaw saturation n at step 0 (0: train with the h
 sharpness_end = 64.0    # n at the last step (geometric annealing); validation: hard clip
 cvar_level = 0.1        # robust aggregate: CVaR over the worst cvar_level of the minibatch
 cvar_weight = 0.0       # training loss = mean + cvar_weight * CVaR (0: nominal tuning)
+gradient = "frozen_jacobian"  # or "exact": see GRADIENTS in tvsjax.tuning.spec
 
 [tune.params]           # groups of ControllerParams fields to tune
 gains = true            # P, I, T
@@ -242,9 +254,16 @@ def _parse_spec(doc, source):
         "cvar_level": (1e-3, 1.0, False),
         "cvar_weight": (0.0, 1e3, False),
     }
+    if "gradient" in t:
+        g = t.pop("gradient")
+        if g not in GRADIENTS:
+            raise UserError(f"tune.gradient: expected one of {', '.join(map(repr, GRADIENTS))}, "
+                            f"got {g!r}")
+        tune["gradient"] = g
     for k, v in t.items():
         if k not in limits:
-            raise UserError(f"tune.{k}: unknown key; allowed: {', '.join(limits)}, params")
+            raise UserError(f"tune.{k}: unknown key; allowed: {', '.join(limits)}, gradient, "
+                            "params")
         lo, hi, integer = limits[k]
         tune[k] = _num(v, f"tune.{k}", lo, hi, integer)
     groups = dict(DEFAULT_GROUPS)

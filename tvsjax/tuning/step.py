@@ -12,10 +12,18 @@ smooth yaw saturation of sharpness n (`controller.saturate`; n = 0: hard clip), 
 differentiate, and apply the optax update inside the same compiled program (no eager update,
 no host sync per leaf); with `update = 0` it only evaluates (held-out sets), so one
 compilation serves the whole job (`TRACES`).
+
+**Derivative** (`tune.gradient`, `tvsjax.tuning.spec.GRADIENTS`): by default the plant's
+integrator is switched to `frozen_jacobian` for the loss (`PlantParams.with_integrator`), which
+leaves every forward value as it is and holds the W-method's W constant in reverse mode (no
+second-order AD through the tire's tangents, `dynamics.linearise`): the gradient of the W-method
+with W frozen, not of the map that is run, cheaper to compile and run; `"exact"` differentiates
+the map that is run.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -58,7 +66,11 @@ def _smoothness(theta, cp_base, weight):
 def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
     TRACES["loss"] += 1
     w = dict(objective)
-    level, cvar_weight = robust
+    level, cvar_weight, gradient = robust
+    if gradient == "frozen_jacobian":  # the same forward values; W held in reverse mode
+        plant = scenarios.plant
+        frozen = dataclasses.replace(plant.integrator, frozen_jacobian=True)
+        scenarios = eqx.tree_at(lambda s: s.plant, scenarios, plant.with_integrator(frozen))
 
     def one(s):
         cp = apply_theta(s.controller, theta)
@@ -83,7 +95,7 @@ _loss_and_grad_jit = eqx.filter_jit(eqx.filter_value_and_grad(_loss, has_aux=Tru
 
 def _static(spec):
     return (tuple(sorted(spec.objective.items())),
-            (spec.tune["cvar_level"], spec.tune["cvar_weight"]))
+            (spec.tune["cvar_level"], spec.tune["cvar_weight"], spec.tune["gradient"]))
 
 
 def make_loss(spec, sim_config: _sim.SimConfig, sharpness: float = 0.0):
