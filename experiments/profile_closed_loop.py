@@ -7,9 +7,10 @@ representative inputs (the state of a short closed-loop run of the benchmark's m
 set), and
 
 - FLOPs and bytes come from XLA's cost analysis of that stage (one call, so no scan body is
-  counted once for many trips): the plant step's count is the substep's times `n_substeps`
-  plus the end-of-step part (`dynamics.step_output`, counted alone), the KPIs' count is per
-  run divided by the number of periods.
+  counted once for many trips): the plant step's count is the substep's (as the step's scan
+  body runs it: from carried loads to the next substep's, `dynamics.SubstepLoads`) times
+  `n_substeps` plus the step's own part (the first substep's loads and `dynamics.step_output`,
+  counted alone), the KPIs' count is per run divided by the number of periods.
   The column "loop" says where a stage program still holds a `while` (checked in the HLO):
   the driver's and KPIs' `searchsorted` binary searches (~8 trips of a few compares, counted
   once: a negligible undercount). The whole loop's own cost analysis (which
@@ -248,29 +249,40 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
     angles = jax.jit(jax.vmap(lambda p, sw: dyn.WheelAngles.of(
         steering.wheel_steer(p.steering, sw))))(pp, steer_wheel)  # fmt: skip
 
-    def sub(p, st, ang, tq, bp):
+    # one substep as the step's scan body runs it: from the loads carried in (computed at the
+    # end of the previous substep) to the new state and the next substep's loads
+    # (`dynamics.SubstepLoads`)
+    loads0 = jax.jit(jax.vmap(dyn.substep_loads))(pp, ps)
+
+    def sub(p, st, ang, tq, bp, loads):
         inp = dyn.PlantInput(steer=0.0, torque=tq, brake=bp)  # the steer enters through ang
-        return dyn.substep(p, st, inp, ang, h)
+        new, extra = dyn.substep(p, st, inp, ang, h, loads)
+        return new, extra, dyn.substep_loads(p, new)
 
     sub_row = _stage(
         f"plant: one substep (x{n_sub})",
         jax.vmap(sub),
-        (pp, ps, angles, torque, brake_p),
+        (pp, ps, angles, torque, brake_p, loads0),
         batch,
         repeats,
         scale=n_sub,
-        carried=(1, 3, 4),
+        carried=(1, 3, 4, 5),
     )
 
-    # the step's end-of-step part (`dynamics.step_output`) alone, on one substep's outputs
+    # the step's own part outside its substep scan: the first substep's loads and the
+    # end-of-step outputs (`dynamics.step_output`), on one substep's outputs
     def sub_out(p, st, ang, tq, bp):
         inp = dyn.PlantInput(steer=0.0, torque=tq, brake=bp)
         return (ang, *dyn.substep(p, st, inp, ang, h))
 
     w4, ps1, extra1 = jax.jit(jax.vmap(sub_out))(pp, ps, angles, torque, brake_p)
+
+    def step_own(p, st, new, ex, w):
+        return dyn.substep_loads(p, st), dyn.step_output(p, st, new, ex, w, period)
+
     out_row = _stage(
-        "plant: end-of-step outputs",
-        jax.vmap(lambda p, st, new, ex, w: dyn.step_output(p, st, new, ex, w, period)),
+        "plant: first substep's loads + end-of-step outputs",
+        jax.vmap(step_own),
         (pp, ps, ps1, extra1, w4),
         batch,
         repeats,

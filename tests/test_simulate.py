@@ -226,13 +226,30 @@ def test_frozen_jacobian_gradient_is_a_descent_quality_approximation(x64):
     assert cos > 0.999, cos
 
 
+def test_chunk_size_cuts_a_device_slice_into_the_fewest_equal_chunks():
+    # arithmetic of simulate.chunk_size (no compile): ceil(n/shards) cut into
+    # k = ceil(slice/limit) chunks of ceil(slice/k) scenarios
+    cfg = lambda c, **kw: sim.SimConfig(duration=1.0, chunk=c, **kw)  # noqa: E731
+    assert sim.chunk_size(4096, cfg(128), 2) == 128  # 2048 per device: 16 chunks
+    assert sim.chunk_size(1000, cfg(128), 2) == 125  # 500: 4 chunks of 125, no padding
+    assert sim.chunk_size(300, cfg(128), 2) == 75  # 150: 2 chunks of 75 (not 128 + 22)
+    assert sim.chunk_size(256, cfg(128), 2) == 0  # 128 per device: one vmap
+    assert sim.chunk_size(4096, cfg(0), 2) == 0  # 0: off
+    assert sim.chunk_size(4096, cfg(None), 2) == sim.CPU_CHUNK  # automatic (CPU devices here)
+    exact = cfg(None, allocation=sim.Allocation.EXACT)
+    assert sim.chunk_size(4096, exact, 1) == 0  # host callbacks: only when asked
+    assert sim.chunk_size(10, cfg(3), 1) == 3 and sim.chunk_size(11, cfg(3), 1) == 3
+
+
 def test_chunked_batch_matches_one_vmap(batch64):
-    # SimConfig.chunk: a loop over chunks inside the compiled call (3 + remainder 1 here),
-    # against the module's one-vmap float64 batch of the same 4 scenarios (shared compile)
+    # SimConfig.chunk: a loop over chunks inside the compiled call (each device's slice of 2
+    # scenarios as 2 chunks of 1 here), against the module's one-vmap float64 batch of the
+    # same 4 scenarios
     a, _ = batch64
     with jax.enable_x64(True):
         scs = sim.stack_scenarios([sim.Scenario.default(m) for m in _manoeuvres()])
-        b = _np(sim.simulate_batch(scs, sim.SimConfig(duration=DUR, chunk=3)))
+        assert sim.chunk_size(4, sim.SimConfig(duration=DUR, chunk=1), 2) == 1
+        b = _np(sim.simulate_batch(scs, sim.SimConfig(duration=DUR, chunk=1)))
     for x, y in zip(jax.tree.leaves(a.final_plant), jax.tree.leaves(b.final_plant), strict=True):
         np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-5)
     assert np.array_equal(a.status, b.status)

@@ -104,12 +104,12 @@ class SimConfig(eqx.Module):
     - `record_allocation`: also return every controller step's allocation problem
       (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
-    - `chunk`: `simulate_batch` runs batches (per device, `tvsjax.devices`) larger than this
-      as a loop over chunks of this many scenarios inside the one compiled call
-      (`jax.lax.map` with `batch_size`), which keeps the working set in cache at large
-      batches; 0 (default) = one vmap over the batch.
-      Per-scenario results agree with the unchunked call to float rounding (XLA vectorises
-      the two shapes differently).
+    - `chunk`: `simulate_batch` runs a device's slice of the batch (`tvsjax.devices`) larger
+      than this as a loop over equal chunks of at most this many scenarios inside the one
+      compiled call (`jax.lax.map`; the slice is padded to whole chunks, `chunk_size`), which
+      keeps the working set in cache at large batches; 0 = one vmap over the slice; None
+      (default) = `CPU_CHUNK` on CPU devices, 0 on GPUs and TPUs (which want the whole batch
+      in one vmap). Per-scenario results agree with the unchunked call to float rounding.
     - `slipmin`: settings of slip-minimisation allocation, used where the controller's
       `allocation_mode` is "slipmin" (`controller.slipmin_allocation`; array leaves tunable;
       default `SlipMinConfig.closed_loop()`).
@@ -123,7 +123,7 @@ class SimConfig(eqx.Module):
     checkpoint: bool = eqx.field(static=True, default=True)
     record_allocation: bool = eqx.field(static=True, default=False)
     allocator: AllocatorConfig = AllocatorConfig()
-    chunk: int = eqx.field(static=True, default=0)
+    chunk: int | None = eqx.field(static=True, default=None)
     slipmin: SlipMinConfig = SlipMinConfig.closed_loop()
 
     def __check_init__(self):
@@ -133,8 +133,9 @@ class SimConfig(eqx.Module):
             raise ValueError(f"SimConfig.delay must be >= 0 s, got {self.delay}")
         if self.decimate < 1:
             raise ValueError(f"SimConfig.decimate must be >= 1, got {self.decimate}")
-        if self.chunk < 0:
-            raise ValueError(f"SimConfig.chunk must be >= 0 (0 = no chunking), got {self.chunk}")
+        if self.chunk is not None and self.chunk < 0:
+            raise ValueError(f"SimConfig.chunk must be >= 0 (0 = no chunking, None = automatic), "
+                             f"got {self.chunk}")
         if len(self.noise) != 4 or any(s < 0 for s in self.noise):
             raise ValueError(f"SimConfig.noise must be 4 standard deviations >= 0: {self.noise}")
 
@@ -390,6 +391,30 @@ def window_status(flags: Array, trace: _kpis.Trace, man: Manoeuvre, duration: Ar
     return flags.astype(jnp.int32), track
 
 
+CPU_CHUNK = 128
+"""`SimConfig.chunk` = None on CPU devices: scenarios per chunk of a device's slice. Measured
+on the 2-core development VM (docs/timings.md, session 10; closed loop, 2 s, 2 CPU devices,
+alternated in one process): batch 4096 81 k car-steps/s unchunked, 86 k / 124 k / 108 k with
+chunks of 256 / 128 / 64; batch 1024 94 k unchunked, 130 k with chunks of 128."""
+
+
+def chunk_size(n: int, config: SimConfig, shards: int = 1) -> int:
+    """Scenarios per chunk (0: no chunking) for a batch of `n` split over `shards` devices: the
+    slice of ceil(n/shards) is cut into the fewest equal chunks of at most the configured
+    size (`SimConfig.chunk`; None: `CPU_CHUNK` on CPU devices, 0 otherwise), so padding the
+    batch to a multiple of shards × chunk adds at most one scenario per chunk. The exact
+    allocator's path (host callbacks) is chunked only when `chunk` is given."""
+    limit = config.chunk
+    if limit is None:
+        cpu = jax.local_devices()[0].platform == "cpu"
+        limit = CPU_CHUNK if cpu and config.allocation != Allocation.EXACT else 0
+    per = -(-n // max(shards, 1))
+    if not 0 < limit < per:
+        return 0
+    k = -(-per // limit)
+    return -(-per // k)
+
+
 def simulate_batch(
     scenarios: Scenario, config: SimConfig | None = None, devices: int | None = None
 ) -> SimResult:
@@ -399,24 +424,27 @@ def simulate_batch(
     command makes, one per core) the batch is split over them (at most `devices` of them;
     None = all, 1 = one device), padded to a multiple of their number by repeating the last
     scenario (the copies are dropped); the exact allocator's host callbacks run on one device.
-    On each device `SimConfig.chunk` > 0 runs the slice as a loop over chunks of that many
-    scenarios."""
+    On each device a slice larger than the chunk size runs as a loop over equal chunks
+    (`SimConfig.chunk`, `chunk_size`; by default on CPU devices), the batch padded the same
+    way to whole chunks."""
     if config is None:
         config = SimConfig()
     n = _devices.batch_size(scenarios)
     shards = 1 if config.allocation == Allocation.EXACT else _devices.n_shards(n, exact=False)
     if devices is not None:
         shards = max(1, min(shards, int(devices)))
-    padded, n = _devices.pad_batch(scenarios, shards)
-    return _devices.unpad(_simulate_batch(padded, config, shards), n)
+    chunk = chunk_size(n, config, shards)
+    padded, n = _devices.pad_batch(scenarios, shards * max(chunk, 1))
+    return _devices.unpad(_simulate_batch(padded, config, shards, chunk), n)
 
 
 @eqx.filter_jit
-def _simulate_batch(scenarios: Scenario, config: SimConfig, shards: int) -> SimResult:
+def _simulate_batch(
+    scenarios: Scenario, config: SimConfig, shards: int, chunk: int
+) -> SimResult:
     def local(batch):
-        n = _devices.batch_size(batch)
-        if 0 < config.chunk < n:
-            return jax.lax.map(lambda s: simulate(s, config), batch, batch_size=config.chunk)
+        if 0 < chunk < _devices.batch_size(batch):  # a whole number of chunks (padded)
+            return jax.lax.map(lambda s: simulate(s, config), batch, batch_size=chunk)
         return jax.vmap(lambda s: simulate(s, config))(batch)
 
     return _devices.map_sharded(local, scenarios, shards)
