@@ -69,6 +69,8 @@ def test_default_job_is_valid():
     [
         ({"tune": {"steps": 0}}, "tune.steps"),
         ({"tune": {"bogus": 1}}, "tune.bogus"),
+        ({"tune": {"gradient": "approximate"}}, "tune.gradient"),
+        ({"tune": {"gradient": ["exact"]}}, "tune.gradient"),
         ({"tune": {"params": {"gain": True}}}, "tune.params.gain"),
         ({"tune": {"batch_size": 9}}, "tune.batch_size"),
         ({"objective": {"yaw": -1.0}}, "objective.yaw"),

@@ -726,9 +726,8 @@ class SubstepLoads(eqx.Module):
     wheel loads `fz` (4,) [N] from the lagged accelerations (module docstring, Loads), the
     tire's cornering stiffness `c` = C(F_z) (4,) [N/rad] (TVS_SPEC 4, a PCHIP), and the road
     patches' `coverage` (N_PATCHES, 4) of the wheels' contact points at the start pose
-    (`surface.coverage`). `fits` makes the tire's
-    `LoadFits` from them: exactly `tire.load_fits` at the road scales `surface.road_scales`
-    gives at that pose.
+    (`surface.coverage`). `fits` makes the tire's `LoadFits` from them: exactly
+    `tire.load_fits` at the road scales `surface.road_scales` gives at that pose.
 
     `step` computes them at the end of each substep for the next one and carries them through
     its substep scan. Why: XLA's CPU backend fuses cheap elementwise work into every consumer,

@@ -256,7 +256,7 @@ def _parse_spec(doc, source):
     }
     if "gradient" in t:
         g = t.pop("gradient")
-        if g not in GRADIENTS:
+        if not isinstance(g, str) or g not in GRADIENTS:
             raise UserError(f"tune.gradient: expected one of {', '.join(map(repr, GRADIENTS))}, "
                             f"got {g!r}")
         tune["gradient"] = g
