@@ -188,7 +188,7 @@ def test_default_gradient_is_the_frozen_jacobian_one_close_to_the_exact_one(x64)
     plant-level check: 1.1-4.2 % per component, direction cosine 0.9998): each tuned leaf's
     gradient within 5 % of its exact one (2-norm), the whole within cosine 0.999."""
     spec, f_exact, theta, sc, w = _default_job_case("exact")
-    spec_f, f_frozen, _, _, _ = _default_job_case("frozen_jacobian")
+    _, f_frozen, _, _, _ = _default_job_case("frozen_jacobian")
     assert tune.parse_spec(tomllib.loads(tune.DEFAULT_TOML)).tune["gradient"] == "frozen_jacobian"
     (loss_e, _), g_e = f_exact(theta, sc, w)
     (loss_f, _), g_f = f_frozen(theta, sc, w)

@@ -696,21 +696,14 @@ def motor_stage(params: PlantParams, state: PlantState, torque: Array, h) -> Mot
 class WheelForces(eqx.Module):
     """The wheel-force model of one substep: the loads `fz` (4,) [N] are fixed in it, so the
     tire's load-dependent fits (`tire.LoadFits`) are evaluated once and reused for every
-    velocity state the integrator asks for. `steer` the `WheelAngles`, `p_brake` [MPa]."""
+    velocity state the integrator asks for (`SubstepLoads.fits`). `steer` the `WheelAngles`,
+    `p_brake` [MPa]."""
 
     params: PlantParams
     fz: Array
     fits: _tire.LoadFits
     steer: WheelAngles
     p_brake: Array
-
-    @classmethod
-    def at_loads(cls, params: PlantParams, fz, steer, p_brake, road=None) -> WheelForces:
-        """`road`: (friction scale (4,), stiffness scale (4,)) from `surface.road_scales`;
-        None: the plant's `mu_road` and no stiffness scale."""
-        mu, stiff = (params.mu_road, None) if road is None else road
-        fits = _tire.load_fits(params.tire, fz, mu, stiff)
-        return cls(params=params, fz=fz, fits=fits, steer=steer, p_brake=p_brake)
 
     def __call__(self, y: Array) -> _Wheel:
         """Per-wheel forces and resisting torques at the velocity vector y (7,)."""
@@ -737,7 +730,9 @@ class SubstepLoads(eqx.Module):
     elements here is one wheel's (or one patch and wheel's) own value, so nothing is computed
     twice; what the consumers still recompute (the blend over the patches, the load fits'
     short polynomials) is cheap. The same operations on the same values: the results are bit
-    for bit those of computing everything at the start of each substep (measured)."""
+    for bit those of computing everything at the start of each substep (closed-loop KPIs at
+    batch 1024 and 4096, session 10). The price: the loads after a step's last substep are
+    computed and dropped (one evaluation per step, ~1 % of the step's FLOPs)."""
 
     fz: Array
     c: Array
