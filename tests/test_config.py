@@ -62,7 +62,7 @@ def test_product_expansion_names_values_and_overrides():
 def test_round_trip_dump_load(tmp_path):
     text = (
         "[simulation]\nallocation = 'equal'\ndelay = 0.022\ndecimate = 2\n"
-        "noise = [0.1, 0.01, 0.5, 0.2]\n"
+        "noise = [0.1, 0.01, 0.5, 0.2]\ndevice_chunk = 64\n"
         "[car]\nmass = 300\n'tire.lambda_mux' = 0.9\ntire.lambda_muy = 0.95\nn_substeps = 4\n"
         "mu_road = [0.6, 0.7, 0.6, 0.7]\n"
         "[controller]\np_gain = 20\n'yaw_rmax[3]' = 1.5\n[driver]\nkp = 0.5\n"
@@ -75,6 +75,7 @@ def test_round_trip_dump_load(tmp_path):
                        "n_substeps": 4, "mu_road": [0.6, 0.7, 0.6, 0.7]}  # fmt: skip
     dumped = C.dump_config(cfg, header="a header\nsecond line")
     assert dumped.startswith("# a header\n# second line\n")
+    assert cfg.simulation.device_chunk == 64 and C.build_job(cfg).sim_config.chunk == 64
     path = tmp_path / "resolved.toml"
     path.write_text(dumped)
     back = C.load_config(path)
@@ -92,6 +93,8 @@ BAD = [
     ("[simulation]\nnoise = [1, 2]\n" + STEP, "simulation.noise: expected 4 standard dev"),
     ("[simulation]\nnoise = [0, 0, -1, 0]\n" + STEP, "simulation.noise[2] = -1 is outside"),
     ("[simulation]\nx64 = 'yes'\n" + STEP, "simulation.x64: expected true or false"),
+    ("[simulation]\ndevice_chunk = -1\n" + STEP, "simulation.device_chunk = -1 must be >= 0"),
+    ("[simulation]\ndevice_chunk = 1.5\n" + STEP, "simulation.device_chunk: expected an int"),
     ("[simulation]\nduration = 0\n" + STEP, "simulation.duration = 0 is outside"),
     ("[simulation]\nduration = 1\n" + STEP, "simulation.duration = 1 s is shorter than run"),
     ("[car]\nmass = -3\n" + STEP, "car.mass = -3.0 kg is outside the allowed range (0, inf) kg"),

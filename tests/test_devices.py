@@ -41,16 +41,19 @@ def test_padding_repeats_the_last_element_and_unpad_drops_it():
     assert m == 3 and same is tree
 
 
-def test_split_batch_equals_vmap_with_gradients_of_closed_over_values():
+@pytest.mark.parametrize("chunk", [0, 2])
+def test_split_batch_equals_vmap_with_gradients_of_closed_over_values(chunk):
     """vmap_sharded(f) == vmap(f), and the gradient of a mean with respect to a value every
-    device closes over is the sum over the devices' slices (not one slice, not twice)."""
+    device closes over is the sum over the devices' slices (not one slice, not twice); the
+    same with each device's slice run as a loop over chunks (chunk 2: 2 chunks per device on
+    two devices, 4 on one)."""
     x = jnp.arange(8.0)  # integers: every sum below is exact in float32
 
     def loss(w, split):
         def f(xi):
             return w * xi + w * w
 
-        out = devices.vmap_sharded(f, x) if split else jax.vmap(f)(x)
+        out = devices.vmap_sharded(f, x, chunk=chunk) if split else jax.vmap(f)(x)
         return jnp.sum(out)
 
     for split in (False, True):
@@ -58,6 +61,12 @@ def test_split_batch_equals_vmap_with_gradients_of_closed_over_values():
         # closed form: sum(3 x + 9) = 3*28 + 72; d/dw = sum(x + 2w) = 28 + 48
         assert float(val) == 3 * 28 + 72
         assert float(g) == 28 + 48
+
+
+def test_a_slice_that_is_not_whole_chunks_is_refused():
+    shards = devices.n_shards(10, exact=True)  # slices of 5 (two devices) or 10: not 3s
+    with pytest.raises(ValueError, match="whole number of chunks"):
+        jax.jit(lambda b: devices.vmap_sharded(lambda v: 2 * v, b, shards, chunk=3))(jnp.ones(10))
 
 
 def test_map_sharded_takes_a_pytree_with_static_leaves():

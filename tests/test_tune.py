@@ -14,10 +14,13 @@ import pytest
 
 from tvsjax import UserError, cli, tune
 
+# batch_size 3 on the suite's two devices: the minibatch is padded to 4 (a copy of its last
+# scenario, dropped before the loss). Chunking a device's slice (minibatches over 2 x 128 on CPU)
+# is tested on its own in tests/test_devices.py; here it would cost ~17 s more compilation.
 SMALL = """
 [tune]
 steps = 4
-batch_size = 2
+batch_size = 3
 eval_every = 2
 learning_rate = 0.05
 seed = 3

@@ -76,14 +76,30 @@ def _mesh(shards: int) -> Mesh:
     return Mesh(np.array(jax.local_devices()[:shards]), (AXIS,))
 
 
-def vmap_sharded(fn: Callable, batch: Any, shards: int | None = None) -> Any:
+def vmap_sharded(fn: Callable, batch: Any, shards: int | None = None, chunk: int = 0) -> Any:
     """`jax.vmap(fn)(batch)`, split over `shards` local devices (default: `n_shards(n,
     exact=True)`) with `jax.shard_map`; for use inside `jit`. The batch length must be a
     multiple of `shards`. `fn` may close over traced values (parameters being differentiated):
-    they are replicated on every device, and their cotangents summed over the devices."""
+    they are replicated on every device, and their cotangents summed over the devices.
+
+    `chunk` > 0 smaller than a device's slice: the slice runs as a loop over chunks of `chunk`
+    (`jax.lax.map` with `batch_size`; a scan in reverse mode too), which keeps a large batch's
+    working set in cache (`tvsjax.simulate.CPU_CHUNK`); the slice must then be a whole number
+    of chunks (`pad_batch` to `shards * chunk`), so no second program is compiled for a
+    remainder."""
     if shards is None:
         shards = n_shards(batch_size(batch), exact=True)
-    return map_sharded(jax.vmap(fn), batch, shards)
+
+    def local(b):
+        n = batch_size(b)
+        if 0 < chunk < n:
+            if n % chunk:
+                raise ValueError(f"a device's slice of {n} is not a whole number of chunks of "
+                                 f"{chunk}: pad the batch to a multiple of shards * chunk")
+            return jax.lax.map(fn, b, batch_size=chunk)
+        return jax.vmap(fn)(b)
+
+    return map_sharded(local, batch, shards)
 
 
 def map_sharded(local: Callable, batch: Any, shards: int) -> Any:

@@ -442,12 +442,7 @@ def simulate_batch(
 def _simulate_batch(
     scenarios: Scenario, config: SimConfig, shards: int, chunk: int
 ) -> SimResult:
-    def local(batch):
-        if 0 < chunk < _devices.batch_size(batch):  # a whole number of chunks (padded)
-            return jax.lax.map(lambda s: simulate(s, config), batch, batch_size=chunk)
-        return jax.vmap(lambda s: simulate(s, config))(batch)
-
-    return _devices.map_sharded(local, scenarios, shards)
+    return _devices.vmap_sharded(lambda s: simulate(s, config), scenarios, shards, chunk)
 
 
 def decimate(trace: _kpis.Trace, k: int) -> _kpis.Trace:

@@ -16,6 +16,8 @@ decimate = 1                # keep every k-th 15 ms controller step in the time 
 noise = [0.0, 0.0, 0.0, 0.0]    # sensor noise std: speed [m/s], yaw rate [rad/s],
                                 # wheel speed [rad/s], acceleration [m/s^2]
 x64 = false                 # run in float64
+device_chunk = 128          # scenarios vectorised together on a device (SimConfig.chunk; 0 =
+                            # the whole slice; default 128 on CPU devices, the slice on GPUs)
 
 [car]                       # tvsjax.dynamics.PlantParams by parameter name (tvsjax.params)
 mass = 296.0

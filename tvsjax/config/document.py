@@ -53,6 +53,9 @@ decimate = 1                   # keep every k-th 15 ms controller step in the ti
 noise = [0.0, 0.0, 0.0, 0.0]   # sensor noise std: speed [m/s], yaw rate [rad/s],
                                #   wheel speed [rad/s], acceleration [m/s^2]
 x64 = false                    # float64 (slower)
+# device_chunk = 128           # scenarios vectorised together on a device: a larger slice
+                               #   runs as a loop over chunks inside the compiled call; 0 = the
+                               #   whole slice; default 128 on CPU devices, the slice on GPUs
 
 [car]           # plant overrides by name (tvsjax.dynamics.PlantParams), for example:
 # mass = 296.0                 # [kg] including the driver
@@ -122,6 +125,8 @@ def to_document(cfg: Config) -> dict[str, Any]:
     expanded, builder defaults and the duration filled in), so loading it reproduces `cfg`."""
     sim = dataclasses.asdict(cfg.simulation)
     sim["noise"] = list(sim["noise"])
+    if sim["device_chunk"] is None:  # automatic (TOML has no null)
+        del sim["device_chunk"]
     doc: dict[str, Any] = {
         "simulation": sim,
         "car": dict(cfg.car),

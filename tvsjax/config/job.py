@@ -39,7 +39,7 @@ SECTIONS = ("simulation", "car", "controller", "driver", "scenario", "ranges")
 ALLOCATIONS = ("differentiable", "exact", "equal")
 """Values of `simulation.allocation` (`tvsjax.controller.Allocation`)."""
 
-SIMULATION_KEYS = ("duration", "allocation", "delay", "decimate", "noise", "x64")
+SIMULATION_KEYS = ("duration", "allocation", "delay", "decimate", "noise", "x64", "device_chunk")
 """Keys of the `[simulation]` section."""
 
 SCENARIO_KEYS = ("kind", "name", "seed", "car", "controller", "driver")
@@ -69,6 +69,7 @@ class Simulation:
     decimate: int = 1
     noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     x64: bool = False
+    device_chunk: int | None = None  # SimConfig.chunk; None: automatic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -412,6 +413,8 @@ def _simulation(d: Any) -> dict[str, Any]:
         if not isinstance(d["x64"], bool):
             raise UserError(f"simulation.x64: expected true or false, got {d['x64']!r}")
         out["x64"] = d["x64"]
+    if "device_chunk" in d:
+        out["device_chunk"] = integer(d["device_chunk"], "simulation.device_chunk", 0)
     return out
 
 
@@ -530,6 +533,7 @@ def build_job(cfg: Config) -> Job:
         delay=s.delay,
         noise=tuple(s.noise),
         decimate=s.decimate,
+        chunk=s.device_chunk,
     )
     base = _base_trees(cfg.car, cfg.controller, cfg.driver, cfg.ranges)
     cache: dict[str, Any] = {}

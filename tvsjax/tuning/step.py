@@ -11,7 +11,10 @@ The step (`make_step`) is one `equinox.filter_jit` function of
 smooth yaw saturation of sharpness n (`controller.saturate`; n = 0: hard clip), aggregate,
 differentiate, and apply the optax update inside the same compiled program (no eager update,
 no host sync per leaf); with `update = 0` it only evaluates (held-out sets), so one
-compilation serves the whole job (`TRACES`).
+compilation serves the whole job (`TRACES`). The minibatch is split over the local devices and,
+on CPU, each device's slice runs in chunks of `simulate.CPU_CHUNK` (`SimConfig.chunk`), as
+`simulate.simulate_batch` does; a minibatch that does not fill the devices' slices and chunks
+is padded with copies of its last scenario that are dropped before the loss is aggregated.
 
 **Derivative** (`tune.gradient`, `tvsjax.tuning.spec.GRADIENTS`): by default the plant's
 integrator is switched to `frozen_jacobian` for the loss (`PlantParams.with_integrator`), which
@@ -79,7 +82,15 @@ def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
         total, terms = _obj.scenario_objective(res, s, w)
         return total, terms, res.kpis, res.status
 
-    total, terms, kpis, status = _devices.vmap_sharded(one, scenarios)  # vmap, over devices
+    # vmap over devices and cache-sized chunks; the batch padded to whole slices and chunks by
+    # repeating its last scenario, whose copies are dropped before anything is aggregated (so
+    # they get no gradient)
+    n = _devices.batch_size(scenarios)
+    shards = _devices.n_shards(n, exact=False)
+    chunk = _sim.chunk_size(n, sim_config, shards)
+    padded, _ = _devices.pad_batch(scenarios, shards * max(chunk, 1))
+    out = _devices.vmap_sharded(one, padded, shards, chunk)
+    total, terms, kpis, status = _devices.unpad(out, n)
     mean = jnp.sum(weights * total) / jnp.maximum(jnp.sum(weights), 1e-12)
     loss = mean
     if cvar_weight:
