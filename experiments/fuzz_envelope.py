@@ -63,11 +63,15 @@ def _log(msg: str) -> None:
 
 
 def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_log,
-        max_seconds: float | None = None, on_chunk=None, controller: str = "per22") -> dict:
+        max_seconds: float | None = None, on_chunk=None, controller: str = "per22",
+        first: int = 0) -> dict:
     """Run the campaign; stops early (at a chunk boundary) after `max_seconds`. `on_chunk`
     gets the summary so far after every chunk (the script writes it, so a killed or
     time-limited campaign still leaves its counts). `controller`: the preset every case runs
-    (`controller.PRESETS`)."""
+    (`controller.PRESETS`). `first`: run only cases first..n-1 of the seed's n cases (the rest
+    of a campaign stopped early; case indices stay those of the whole campaign)."""
+    if not 0 <= first < n:
+        raise ValueError(f"first = {first} must be in [0, n = {n})")
     rng = np.random.default_rng(seed)
     cases = env.sample(rng, n)
     evaluate = env.make_evaluator(sim.SimConfig(duration=duration))
@@ -89,8 +93,8 @@ def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_lo
             part = np.concatenate([part, np.repeat(part[:1], chunk - m)])
         return part, m
 
-    starts = list(range(0, n, chunk))
-    part, m = padded(0)
+    starts = list(range(first, n, chunk))
+    part, m = padded(first)
     pending = evaluate(env.build(part, duration, controller))  # dispatched asynchronously
     for j, start in enumerate(starts):
         res, grads = pending
@@ -146,7 +150,8 @@ def _summary(v: dict, t0: float) -> dict:
     failing, top_grad, top_kpi, t_first = v["failing"], v["top_grad"], v["top_kpi"], v["t_first"]
     wall = time.time() - t0
     return {
-        "n_cases": v["done"],
+        "n_cases": v["done"] - v["first"],
+        "first_case": v["first"],
         "n_planned": n,
         "chunk": chunk,
         "duration_s": duration,
@@ -186,6 +191,8 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=256, help="cases per compiled call")
     ap.add_argument("--duration", type=float, default=2.0, help="simulated time per case [s]")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--start", type=int, default=0, help="first case to run (finish a campaign "
+                    "stopped by --max-seconds: cases START..N-1 of the same --n and --seed)")
     ap.add_argument("--out", type=Path, required=True, help="directory for summary.json")
     ap.add_argument("--smoke", action="store_true", help="16 cases, chunk 8, 0.6 s")
     ap.add_argument("--controller", default="per22", choices=sorted(PRESETS),
@@ -198,6 +205,9 @@ def main(argv=None) -> int:
     if a.n < 1 or a.chunk < 1 or a.duration <= 0:
         print("error: --n, --chunk and --duration must be positive", file=sys.stderr)
         return 2
+    if not 0 <= a.start < a.n:
+        print(f"error: --start {a.start} must be in [0, --n {a.n})", file=sys.stderr)
+        return 2
     a.out.mkdir(parents=True, exist_ok=True)
     args = sys.argv[1:] if argv is None else argv
     extra = {
@@ -209,7 +219,7 @@ def main(argv=None) -> int:
         write_json(a.out / "summary.json", {**summary, **extra})
 
     summary = run(a.n, a.chunk, a.duration, a.seed, max_seconds=a.max_seconds, on_chunk=save,
-                  controller=a.controller)
+                  controller=a.controller, first=a.start)
     nf = summary["non_finite"]
     print(
         f"wrote {a.out / 'summary.json'}: {summary['n_cases']} cases, non-finite states "

@@ -47,7 +47,7 @@ def batch_size(tree: Any) -> int:
 
 def n_shards(n: int, *, exact: bool) -> int:
     """How many local devices a batch of `n` is split over. With `exact`, the largest count
-    that divides `n` (a weighted mean cannot take padded copies). Otherwise the batch will be
+    that divides `n` (for callers that do not pad the batch). Otherwise the batch will be
     padded (`pad_batch`): the fewest devices that give each the shortest slice, ceil(n/D) for
     D local devices, so the padding is less than one slice (n = 17 on 16 devices: 9 devices of
     2, not 16 of 2)."""
