@@ -64,14 +64,16 @@ def _log(msg: str) -> None:
 
 def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_log,
         max_seconds: float | None = None, on_chunk=None, controller: str = "per22",
-        first: int = 0) -> dict:
+        first: int = 0, last: int | None = None) -> dict:
     """Run the campaign; stops early (at a chunk boundary) after `max_seconds`. `on_chunk`
     gets the summary so far after every chunk (the script writes it, so a killed or
     time-limited campaign still leaves its counts). `controller`: the preset every case runs
-    (`controller.PRESETS`). `first`: run only cases first..n-1 of the seed's n cases (the rest
-    of a campaign stopped early; case indices stay those of the whole campaign)."""
-    if not 0 <= first < n:
-        raise ValueError(f"first = {first} must be in [0, n = {n})")
+    (`controller.PRESETS`). `first`, `last`: run only cases first..last-1 of the seed's n cases
+    (default all; to finish a campaign stopped early, or to split one over processes; case
+    indices stay those of the whole campaign)."""
+    last = n if last is None else last
+    if not 0 <= first < last <= n:
+        raise ValueError(f"need 0 <= first = {first} < last = {last} <= n = {n}")
     rng = np.random.default_rng(seed)
     cases = env.sample(rng, n)
     evaluate = env.make_evaluator(sim.SimConfig(duration=duration))
@@ -87,13 +89,13 @@ def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_lo
     t_first = None
 
     def padded(start):
-        part = cases[start : start + chunk]
+        part = cases[start : min(start + chunk, last)]
         m = len(part)
         if m < chunk:  # pad to the compiled shape
             part = np.concatenate([part, np.repeat(part[:1], chunk - m)])
         return part, m
 
-    starts = list(range(first, n, chunk))
+    starts = list(range(first, last, chunk))
     part, m = padded(first)
     pending = evaluate(env.build(part, duration, controller))  # dispatched asynchronously
     for j, start in enumerate(starts):
@@ -131,12 +133,12 @@ def run(n: int, chunk: int, duration: float, seed: int, worst: int = 10, log=_lo
             for i in np.argsort(-np.nan_to_num(v, nan=np.inf))[:worst]:
                 top_kpi[k].append((_num(v[i]), start + int(i), _row(part[i])))
             top_kpi[k] = sorted(top_kpi[k], key=_worst_first)[:worst]
-        done = min(start + chunk, n)
+        done = min(start + chunk, last)
         log(f"{done}/{n} cases, {time.time() - t0:.0f} s; failures {fails}")
         summary = _summary(locals(), t0)
         if on_chunk is not None:
             on_chunk(summary)
-        if max_seconds is not None and time.time() - t0 > max_seconds and done < n:
+        if max_seconds is not None and time.time() - t0 > max_seconds and done < last:
             log(f"stopping after {done} cases: --max-seconds {max_seconds:g} reached")
             break
         if j + 1 < len(starts):
@@ -152,6 +154,7 @@ def _summary(v: dict, t0: float) -> dict:
     return {
         "n_cases": v["done"] - v["first"],
         "first_case": v["first"],
+        "end_case": v["last"],
         "n_planned": n,
         "chunk": chunk,
         "duration_s": duration,
@@ -193,6 +196,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--start", type=int, default=0, help="first case to run (finish a campaign "
                     "stopped by --max-seconds: cases START..N-1 of the same --n and --seed)")
+    ap.add_argument("--end", type=int, help="run cases before this one only (default --n): split "
+                    "a campaign over processes")
     ap.add_argument("--out", type=Path, required=True, help="directory for summary.json")
     ap.add_argument("--smoke", action="store_true", help="16 cases, chunk 8, 0.6 s")
     ap.add_argument("--controller", default="per22", choices=sorted(PRESETS),
@@ -205,8 +210,9 @@ def main(argv=None) -> int:
     if a.n < 1 or a.chunk < 1 or a.duration <= 0:
         print("error: --n, --chunk and --duration must be positive", file=sys.stderr)
         return 2
-    if not 0 <= a.start < a.n:
-        print(f"error: --start {a.start} must be in [0, --n {a.n})", file=sys.stderr)
+    end = a.n if a.end is None else a.end
+    if not 0 <= a.start < end <= a.n:
+        print(f"error: need 0 <= --start {a.start} < --end {end} <= --n {a.n}", file=sys.stderr)
         return 2
     a.out.mkdir(parents=True, exist_ok=True)
     args = sys.argv[1:] if argv is None else argv
@@ -219,7 +225,7 @@ def main(argv=None) -> int:
         write_json(a.out / "summary.json", {**summary, **extra})
 
     summary = run(a.n, a.chunk, a.duration, a.seed, max_seconds=a.max_seconds, on_chunk=save,
-                  controller=a.controller, first=a.start)
+                  controller=a.controller, first=a.start, last=end)
     nf = summary["non_finite"]
     print(
         f"wrote {a.out / 'summary.json'}: {summary['n_cases']} cases, non-finite states "

@@ -16,7 +16,7 @@ The ratio column is (forward + reverse) / forward: what the gradient of that sta
 units of the stage. The machine is shared and noisy: compare only numbers from one run.
 
     python experiments/profile_gradient.py [--batch 1024] [--duration 1.0] [--repeats 5]
-        [--out runs/profile_gradient] [--smoke]
+        [--out runs/profile_gradient] [--smoke] [--stages-only]
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def _pair(prof, name, f, args, batch, repeats, n_diff, carried, scale=1.0):
             "with_reverse_kflop": both["flops"] / 1e3}
 
 
-def profile(batch: int, duration: float, repeats: int):
+def profile(batch: int, duration: float, repeats: int, loss: bool = True):
     prof = _load("profile_closed_loop")
     bench = _load("bench_closed_loop")
     sc = bench.scenario_batch(batch, duration)
@@ -151,7 +151,7 @@ def profile(batch: int, duration: float, repeats: int):
     loops = {}
     cp0 = jax.tree.map(lambda a: a[0], sc.controller)
     w = jnp.ones(batch)
-    for gradient in ("frozen_jacobian", "exact"):
+    for gradient in ("frozen_jacobian", "exact") if loss else ():
         spec = tune.default_spec()
         spec.tune["gradient"] = gradient
         theta = tune.init_theta(spec.names, cp0)
@@ -191,10 +191,12 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default="runs/profile_gradient")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes")
+    ap.add_argument("--stages-only", action="store_true",
+                    help="skip the tuning loss (its two gradient programs take minutes to compile)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.batch, args.duration, args.repeats = 2, 0.3, 1
-    rep = profile(args.batch, args.duration, args.repeats)
+    rep = profile(args.batch, args.duration, args.repeats, loss=not args.stages_only)
     print_table(rep)
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "profile_gradient.json"), rep)
