@@ -104,10 +104,11 @@ class SimConfig(eqx.Module):
     - `record_allocation`: also return every controller step's allocation problem
       (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
-    - `chunk`: `simulate_batch` runs a device's slice of the batch (`tvsjax.devices`) larger
-      than this as a loop over equal chunks of at most this many scenarios inside the one
-      compiled call (`jax.lax.map`; the slice is padded to whole chunks, `chunk_size`), which
-      keeps the working set in cache at large batches; 0 = one vmap over the slice; None
+    - `chunk`: `simulate_batch` (and the tuner's loss) runs a device's slice of the batch
+      (`tvsjax.devices`) larger than this as a loop over equal chunks of at most this many
+      scenarios inside the one compiled call (`jax.lax.map`; the slice is padded to whole
+      chunks, `chunk_size`), which keeps the working set in cache at large batches (a job
+      file's `simulation.device_chunk`); 0 = one vmap over the slice; None
       (default) = `CPU_CHUNK` on CPU devices, 0 on GPUs and TPUs (which want the whole batch
       in one vmap). Per-scenario results agree with the unchunked call to float rounding.
     - `slipmin`: settings of slip-minimisation allocation, used where the controller's
