@@ -45,8 +45,11 @@ from tvsjax._numerics import safe_norm
 HERE = pathlib.Path(__file__).resolve().parent
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
+def _load_profiler():
+    """experiments/profile_closed_loop.py, whose stage timing (`_stage`, `_time`) and script
+    loader (`_load`) this script reuses."""
+    spec = importlib.util.spec_from_file_location("profile_closed_loop",
+                                                  HERE / "profile_closed_loop.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -83,8 +86,8 @@ def _pair(prof, name, f, args, batch, repeats, n_diff, carried, scale=1.0):
 
 
 def profile(batch: int, duration: float, repeats: int, loss: bool = True):
-    prof = _load("profile_closed_loop")
-    bench = _load("bench_closed_loop")
+    prof = _load_profiler()
+    bench = prof._load("bench_closed_loop")
     sc = bench.scenario_batch(batch, duration)
     cfg = sim.SimConfig(duration=duration)
     period = float(sc.controller.period)
@@ -128,15 +131,14 @@ def profile(batch: int, duration: float, repeats: int, loss: bool = True):
         steering.wheel_steer(p.steering, sw))))(pp, steer_wheel)  # fmt: skip
     loads0 = jax.jit(jax.vmap(dyn.substep_loads))(pp, ps)
 
+    def sub(st, tq, bp, loads, ang, p):  # one substep as `dynamics.step`'s scan body runs it
+        inp = dyn.PlantInput(steer=0.0, torque=tq, brake=bp)
+        new, extra = dyn.substep(p, st, inp, ang, h, loads)
+        return new, extra, dyn.substep_loads(p, new)
+
     for frozen in (True, False):
         integ = dataclasses.replace(pp.integrator, frozen_jacobian=frozen)
         p_int = pp.with_integrator(integ)
-
-        def sub(st, tq, bp, loads, ang, p):
-            inp = dyn.PlantInput(steer=0.0, torque=tq, brake=bp)
-            new, extra = dyn.substep(p, st, inp, ang, h, loads)
-            return new, extra, dyn.substep_loads(p, new)
-
         label = "W frozen in reverse" if frozen else "exact derivative"
         rows.append(_pair(prof, f"plant: one substep x{n_sub} ({label})", jax.vmap(sub),
                           (ps, torque, brake_p, loads0, angles, p_int), batch, repeats, 6,
