@@ -134,6 +134,14 @@ discrete map that is run, W included (tests/test_dynamics.py, tests/test_simulat
 them against central differences). `Ros2(frozen_jacobian=True)` holds W constant instead (the
 derivative of the same W-method with W frozen; cheaper reverse mode, but 1–4 % off the exact
 derivative on the closed-loop gradient test, because the wheel spin is stiff; see `linearise`).
+In reverse mode each substep is rematerialised (`jax.checkpoint` on the substep scan's body,
+`step`): the backward pass stores only each substep's carry (state and next loads) and
+recomputes the substep before transposing it, instead of stacking the ~300 intermediates of
+its tire, Jacobian and solve (on XLA's CPU backend each stacked intermediate is a
+dynamic-update-slice of its own, per substep). Forward values are unchanged; derivatives are
+the same function. Measured (docs/timings.md, session 12; tuner loss value and gradient, 1024
+turns × 10 s, 2 CPU devices, one process each): 27.0 → 22.2 s, first call 91 → 76 s, peak RSS
+1.48 → 1.49 GiB.
 
 Why this file is long: the plant is one concept whose stages (loads, motors, wheel forces,
 linearisation, energy bookkeeping, pose) share its parameter, state and output types; each stage
@@ -1016,7 +1024,8 @@ def step(
         return (new, substep_loads(p, new)), extra
 
     init = (state, substep_loads(p, state))
-    (new, _), extras = jax.lax.scan(body, init, None, length=p.n_substeps)
+    # rematerialised in reverse mode (module docstring, "Derivatives"); no effect on forward
+    (new, _), extras = jax.lax.scan(jax.checkpoint(body), init, None, length=p.n_substeps)
     last = jax.tree_util.tree_map(lambda a: a[-1], extras)
     return new, step_output(p, state, new, last, steer, p.n_substeps * h)
 

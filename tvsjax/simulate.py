@@ -11,7 +11,8 @@ the whole thing, so N scenarios are one compiled call.
 
 Reverse-mode memory: each controller period is wrapped in `jax.checkpoint`, so the backward
 pass stores only the loop carry per period (tens of floats per scenario) and recomputes the
-plant substeps, instead of storing every intermediate of every substep.
+period, instead of storing every intermediate of every substep; inside it, `dynamics.step`
+rematerialises each plant substep in turn (its module docstring, "Derivatives").
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
