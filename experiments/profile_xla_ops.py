@@ -1,0 +1,245 @@
+"""Where the tuner's gradient spends its time, per XLA operation of the compiled program.
+
+`experiments/profile_gradient.py` times the closed loop's stages one by one; this script looks
+inside the ONE program the tuner runs: the default job's loss, value and gradient with respect
+to the tuned parameters θ (`tvsjax.tuning.step._loss_and_grad_jit`), on `--batch` scenarios
+of `--duration` s (the default job's first training turns, repeated), on one CPU device. It
+compiles the program once, runs it under `jax.profiler.trace` with XLA's per-thunk trace events
+switched on (`--xla_cpu_enable_xprof_traceme`), reads the events back from the profile's XSpace
+file and joins every executed thunk to its instruction in the compiled HLO text (its shape and
+`op_name`, the JAX transformation path). Time is then summed
+
+- by phase: `forward` (the primal loop, `jvp(...)` in the op path), `backward: recompute` (the
+  rematerialised forward inside the reverse loop, `rematted_computation`), `backward:
+  transpose` (the transposed operations) and `other` (outside the loops, or not matched);
+- by op path (the JAX call path after the outer loops, to `--depth` components);
+- by thunk (the largest single operations, with call counts).
+
+Shares are of the summed leaf thunks (loops and calls contain their bodies' events and are
+left out). Profiling adds a fixed cost per thunk (the profiled execution takes about twice the
+unprofiled run on the 2-core development VM, both printed), so many small operations are
+over-weighted: read the shares as an upper bound for small thunks and compare only numbers
+from one run. The XSpace file is read
+with a minimal protobuf schema of the few `tsl/profiler/protobuf/xplane.proto` fields needed
+here (event names and durations), so no profiler package is needed.
+
+    python experiments/profile_xla_ops.py [--batch 1024] [--duration 1.0] [--depth 3]
+        [--top 25] [--out runs/profile_xla_ops]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import os
+import pathlib
+import re
+import sys
+import tempfile
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+
+def _xspace_class():
+    """Message class for the XSpace fields read here (field numbers of xplane.proto)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    T = descriptor_pb2.FieldDescriptorProto
+    fdp = descriptor_pb2.FileDescriptorProto(name="tvsjax_xplane_min.proto",
+                                             package="tvsjax_xmin", syntax="proto3")
+
+    def message(name, fields):
+        m = fdp.message_type.add(name=name)
+        for fname, number, typ, label, type_name in fields:
+            f = m.field.add(name=fname, number=number, type=typ, label=label)
+            if type_name:
+                f.type_name = ".tvsjax_xmin." + type_name
+
+    one, rep = T.LABEL_OPTIONAL, T.LABEL_REPEATED
+    message("XEvent", [("metadata_id", 1, T.TYPE_INT64, one, None),
+                       ("duration_ps", 3, T.TYPE_INT64, one, None)])
+    message("XLine", [("events", 4, T.TYPE_MESSAGE, rep, "XEvent")])
+    message("XEventMetadata", [("id", 1, T.TYPE_INT64, one, None),
+                               ("name", 2, T.TYPE_STRING, one, None)])
+    message("MetadataEntry", [("key", 1, T.TYPE_INT64, one, None),
+                              ("value", 2, T.TYPE_MESSAGE, one, "XEventMetadata")])
+    message("XPlane", [("lines", 3, T.TYPE_MESSAGE, rep, "XLine"),
+                       ("event_metadata", 4, T.TYPE_MESSAGE, rep, "MetadataEntry")])
+    message("XSpace", [("planes", 1, T.TYPE_MESSAGE, rep, "XPlane")])
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("tvsjax_xmin.XSpace"))
+
+
+def event_totals(xspace_path: str) -> tuple[collections.Counter, collections.Counter]:
+    """(total duration [ps], count) of every trace event name in an XSpace file."""
+    space = _xspace_class()()
+    space.ParseFromString(pathlib.Path(xspace_path).read_bytes())
+    total, count = collections.Counter(), collections.Counter()
+    for plane in space.planes:
+        names = {e.key: e.value.name for e in plane.event_metadata}
+        for line in plane.lines:
+            for ev in line.events:
+                name = names.get(ev.metadata_id, "?")
+                total[name] += ev.duration_ps
+                count[name] += 1
+    return total, count
+
+
+_INSTR = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = (\S+) .*?metadata=\{([^}]*)\}")
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+
+
+def hlo_metadata(hlo_text: str) -> dict[str, tuple[str, str]]:
+    """instruction name -> (shape, op_name) of every instruction with metadata."""
+    out = {}
+    for line in hlo_text.splitlines():
+        m = _INSTR.match(line)
+        if m:
+            name, shape, md = m.groups()
+            op = _OP_NAME.search(md)
+            out[name] = (shape, op.group(1) if op else "")
+    return out
+
+
+def phase(op_name: str) -> str:
+    if "rematted_computation" in op_name:
+        return "backward: recompute"
+    if "transpose(" in op_name:
+        return "backward: transpose"
+    if "jvp(" in op_name:
+        return "forward"
+    return "other"
+
+
+def op_path(op_name: str, depth: int) -> str:
+    """The op path after the loops' wrappers (while/body, closed_call, vmap, checkpoint)."""
+    skip = {"while", "body", "closed_call", "vmap()", "checkpoint", "rematted_computation"}
+    parts = [p for p in op_name.split("/")[1:] if p not in skip and not p.startswith(
+        ("jvp(", "transpose("))]
+    return "/".join(parts[:depth]) or "(loop)"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--duration", type=float, default=1.0)
+    ap.add_argument("--depth", type=int, default=3, help="op path components to group by")
+    ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--out", default="runs/profile_xla_ops")
+    args = ap.parse_args(argv)
+    if args.batch < 1 or not args.duration > 0:
+        print("profile_xla_ops: --batch must be >= 1 and --duration > 0", file=sys.stderr)
+        return 2
+
+    os.environ.setdefault("TVSJAX_CPU_DEVICES", "1")
+    sys.path.insert(0, str(HERE.parent))
+    from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults
+
+    apply_xla_cpu_defaults()
+    apply_cpu_devices(1)
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_enable_xprof_traceme=true").strip()
+    import tomllib
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from tvsjax import tune
+    from tvsjax._errors import UserError
+    from tvsjax._io import write_json
+    from tvsjax.tuning import step as S
+
+    doc = tomllib.loads(tune.DEFAULT_TOML)
+    doc["simulation"]["duration"] = args.duration
+    for part in ("train", "heldout"):
+        for turn in doc[part]:
+            turn["duration"] = min(turn.get("duration", args.duration), args.duration)
+    try:
+        spec = tune.parse_spec(doc)
+    except UserError as exc:  # e.g. a duration that ends before a turn's events
+        print(f"profile_xla_ops: --duration {args.duration}: {exc}", file=sys.stderr)
+        return 2
+    job = tune._config.build_job(spec.train)
+    objective, robust = S._static(spec)
+    theta = tune.init_theta(spec.names, jax.tree.map(lambda a: a[0], job.scenarios.controller))
+    idx = np.arange(args.batch) % int(job.scenarios.seed.shape[0])
+    scenarios = tune._take(job.scenarios, list(idx))
+    call = (theta, scenarios, jnp.ones(args.batch), jnp.asarray(1.0), job.sim_config,
+            objective, robust)
+
+    t0 = time.perf_counter()
+    lowered = S._loss_and_grad_jit.lower(*call)
+    compiled = lowered.compile()
+    t_compile = time.perf_counter() - t0
+    hlo = getattr(compiled, "compiled", compiled).as_text()
+    jax.block_until_ready(compiled(*call))
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*call))
+    t_run = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        with jax.profiler.trace(tmp):
+            jax.block_until_ready(compiled(*call))
+        t_profiled = time.perf_counter() - t0
+        files = glob.glob(os.path.join(tmp, "plugins", "profile", "*", "*.xplane.pb"))
+        if not files:
+            print("profile_xla_ops: the profiler wrote no XSpace file", file=sys.stderr)
+            return 1
+        total, count = event_totals(files[0])
+
+    meta = hlo_metadata(hlo)
+    # leaf thunks only: a loop's or call's event contains the events of its body
+    containers = ("while", "conditional", "call", "ThunkExecutor", "$")
+    thunks = {k: v for k, v in total.items() if k in meta and not k.startswith(containers)}
+    unmatched = sum(v for k, v in total.items() if k not in meta and not k.startswith(
+        containers))
+    executed = total.get("ThunkExecutor::Execute (wait for completion)", 0) / 1e12
+    whole = sum(thunks.values()) + unmatched
+    by_phase, by_path = collections.Counter(), collections.Counter()
+    for name, ps in thunks.items():
+        op = meta[name][1]
+        by_phase[phase(op)] += ps
+        by_path[(phase(op), op_path(op, args.depth))] += ps
+    by_phase["other"] += unmatched
+
+    def pct(ps):
+        return round(100.0 * ps / whole, 2) if whole else 0.0
+
+    print(f"tuning loss value+gradient, {args.batch} x {args.duration} s, one CPU device: "
+          f"compile {t_compile:.1f} s, run {t_run:.2f} s, profiled run {executed:.2f} s "
+          f"({t_profiled:.1f} s with the profile's collection), "
+          f"{sum(count[k] for k in thunks)} thunk events ({pct(unmatched)} % not matched)")
+    print("\nby phase:")
+    for k, v in by_phase.most_common():
+        print(f"  {pct(v):6.2f} %  {k}")
+    print(f"\nby op path (depth {args.depth}):")
+    for (ph, path), v in by_path.most_common(args.top):
+        print(f"  {pct(v):6.2f} %  {ph:22s} {path}")
+    print("\nlargest thunks:")
+    rows = sorted(thunks.items(), key=lambda kv: -kv[1])[: args.top]
+    for name, ps in rows:
+        shape, op = meta[name]
+        print(f"  {pct(ps):6.2f} %  {count[name]:7d} x {ps / count[name] / 1e6:8.2f} us  "
+              f"{name} {shape}  [{phase(op)}] {op_path(op, args.depth)}")
+    out = pathlib.Path(args.out)
+    write_json(out / "summary.json", {
+        "batch": args.batch, "duration_s": args.duration, "devices": 1,
+        "compile_s": t_compile, "run_s": t_run, "profiled_run_s": executed,
+        "profiled_with_collection_s": t_profiled,
+        "unmatched_percent": pct(unmatched),
+        "by_phase_percent": {k: pct(v) for k, v in by_phase.items()},
+        "by_op_path_percent": [{"phase": ph, "path": path, "percent": pct(v)}
+                               for (ph, path), v in by_path.most_common(200)],
+        "thunks": [{"name": n, "shape": meta[n][0], "op_name": meta[n][1], "calls": count[n],
+                    "percent": pct(ps)} for n, ps in rows],
+    })
+    print(f"\nwrote {out / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
