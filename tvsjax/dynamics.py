@@ -139,7 +139,9 @@ In reverse mode each substep is rematerialised (`jax.checkpoint` on the substep 
 recomputes the substep before transposing it, instead of stacking the ~300 intermediates of
 its tire, Jacobian and solve (on XLA's CPU backend each stacked intermediate is a
 dynamic-update-slice of its own, per substep). Forward values are unchanged; derivatives are
-the same function. Measured (docs/timings.md, session 12; tuner loss value and gradient, 1024
+the same function (float64 tuning gradients agree with the un-rematerialised ones to ~1e-5
+relative, the rounding of a recomputed forward amplified by the closed loop, as switching the
+per-period checkpoint of `simulate` gives). Measured (docs/timings.md, session 12; tuner loss value and gradient, 1024
 turns × 10 s, 2 CPU devices, one process each): 27.0 → 22.2 s, first call 91 → 76 s, peak RSS
 1.48 → 1.49 GiB.
 
