@@ -141,9 +141,9 @@ its tire, Jacobian and solve (on XLA's CPU backend each stacked intermediate is 
 dynamic-update-slice of its own, per substep). Forward values are unchanged; derivatives are
 the same function (float64 tuning gradients agree with the un-rematerialised ones to ~1e-5
 relative, the rounding of a recomputed forward amplified by the closed loop, as switching the
-per-period checkpoint of `simulate` gives). Measured (docs/timings.md, session 12; tuner loss value and gradient, 1024
-turns × 10 s, 2 CPU devices, one process each): 27.0 → 22.2 s, first call 91 → 76 s, peak RSS
-1.48 → 1.49 GiB.
+per-period checkpoint of `simulate` gives). Measured (docs/timings.md, session 12; tuner loss
+value and gradient, 1024 turns × 10 s, 2 CPU devices, one process each): 27.0 → 22.2 s, first
+call 91 → 76 s, peak RSS 1.48 → 1.49 GiB.
 
 Why this file is long: the plant is one concept whose stages (loads, motors, wheel forces,
 linearisation, energy bookkeeping, pose) share its parameter, state and output types; each stage
