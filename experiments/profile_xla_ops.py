@@ -21,7 +21,8 @@ unprofiled run on the 2-core development VM, both printed), so many small operat
 over-weighted: read the shares as an upper bound for small thunks and compare only numbers
 from one run. The XSpace file is read
 with a minimal protobuf schema of the few `tsl/profiler/protobuf/xplane.proto` fields needed
-here (event names and durations), so no profiler package is needed.
+here (event names and durations), so no profiler package is needed, only `protobuf`
+(installed with the `test` extra's Ray; else `pip install protobuf`).
 
     python experiments/profile_xla_ops.py [--batch 1024] [--duration 1.0] [--depth 3]
         [--top 25] [--out runs/profile_xla_ops]
@@ -44,7 +45,11 @@ HERE = pathlib.Path(__file__).resolve().parent
 
 def _xspace_class():
     """Message class for the XSpace fields read here (field numbers of xplane.proto)."""
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    try:
+        from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    except ImportError as exc:  # not a tvsjax dependency (Ray, in the test extra, brings it)
+        raise SystemExit("profile_xla_ops: needs the protobuf package to read the profile: "
+                         "pip install protobuf") from exc
 
     T = descriptor_pb2.FieldDescriptorProto
     fdp = descriptor_pb2.FileDescriptorProto(name="tvsjax_xplane_min.proto",
