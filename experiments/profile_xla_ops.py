@@ -139,7 +139,6 @@ def main(argv=None) -> int:
         print("profile_xla_ops: --batch must be >= 1 and --duration > 0", file=sys.stderr)
         return 2
 
-    os.environ.setdefault("TVSJAX_CPU_DEVICES", "1")
     sys.path.insert(0, str(HERE.parent))
     from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults
 
@@ -172,7 +171,7 @@ def main(argv=None) -> int:
     objective, robust = S._static(spec)
     theta = tune.init_theta(spec.names, jax.tree.map(lambda a: a[0], job.scenarios.controller))
     idx = np.arange(args.batch) % int(job.scenarios.seed.shape[0])
-    scenarios = tune._take(job.scenarios, list(idx))
+    scenarios = tune.take(job.scenarios, list(idx))
     call = (theta, scenarios, jnp.ones(args.batch), jnp.asarray(1.0), job.sim_config,
             objective, robust)
 
