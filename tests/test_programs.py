@@ -1,0 +1,214 @@
+"""The program cache (`tvsjax._programs`): lowered programs kept between processes with
+`jax.export`, the same outputs as `equinox.filter_jit`, and every failure of the cache a
+warning and a plain compile. Expected values come from the plain `filter_jit` program (the
+reference the cache must reproduce bit for bit: the same StableHLO is compiled)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tvsjax import _programs
+from tvsjax import devices as _devices
+from tvsjax._errors import UserError
+
+
+@dataclasses.dataclass(frozen=True)
+class Cfg:
+    scale: float
+    n: int
+
+
+TRACED = {"f": 0}
+
+
+def f(x, cfg):
+    TRACED["f"] += 1
+    y = x["a"] * cfg.scale + jnp.sum(x["b"]) + jnp.sin(x["a"]) ** cfg.n
+    return {"y": y, "n": cfg.n, "grad": jax.grad(lambda a: jnp.sum(jnp.tanh(a) ** 2))(x["a"])}
+
+
+def args(shape=(3,)):
+    rng = np.random.default_rng(0)
+    return {"a": jnp.asarray(rng.normal(size=shape), jnp.float32),
+            "b": jnp.asarray(rng.normal(size=(2, 2)), jnp.float32)}
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """The program cache on in a fresh directory, memo and warnings reset; restored after."""
+    monkeypatch.setattr(_programs, "_DIR", None)
+    monkeypatch.setattr(_programs, "_MEMO", {})
+    monkeypatch.setattr(_programs, "_WARNED", set())
+    return _programs.enable(tmp_path / "programs")
+
+
+def same(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_round_trip_loads_instead_of_tracing(cache):
+    g = _programs.jit(f, "test-f")
+    ref = eqx.filter_jit(f)(args(), Cfg(2.0, 3))
+    out = g(args(), Cfg(2.0, 3))
+    same(out, ref)
+    assert out["n"] == 3  # a static (non-array) output comes back as it is
+    files = list(cache.glob("test-f-*.jaxprog"))
+    assert len(files) == 1
+    _programs.clear_memo()  # as a new process: only the directory remains
+    traced, loaded = TRACED["f"], _programs.STATS["loaded:test-f"]
+    out2 = g(args(), Cfg(2.0, 3))
+    assert TRACED["f"] == traced and _programs.STATS["loaded:test-f"] == loaded + 1
+    same(out2, ref)
+    # in memory afterwards: neither traced nor read again
+    g(args(), Cfg(2.0, 3))
+    assert TRACED["f"] == traced and _programs.STATS["loaded:test-f"] == loaded + 1
+
+
+def test_key_separates_statics_shapes_and_names(cache):
+    g, h = _programs.jit(f, "test-f"), _programs.jit(f, "test-h")
+    base = _programs.program_key("test-f", (args(), Cfg(2.0, 3)))
+    assert base == _programs.program_key("test-f", (args(), Cfg(2.0, 3)))
+    assert base != _programs.program_key("test-f", (args(), Cfg(2.0, 4)))
+    assert base != _programs.program_key("test-f", (args((4,)), Cfg(2.0, 3)))
+    assert base != _programs.program_key("test-h", (args(), Cfg(2.0, 3)))
+    same(g(args(), Cfg(2.0, 4)), eqx.filter_jit(f)(args(), Cfg(2.0, 4)))
+    same(g(args((4,)), Cfg(2.0, 3)), eqx.filter_jit(f)(args((4,)), Cfg(2.0, 3)))
+    h(args(), Cfg(2.0, 3))
+    assert len(list(cache.glob("test-f-*"))) == 2 and len(list(cache.glob("test-h-*"))) == 1
+
+
+def test_a_corrupt_entry_is_rebuilt(cache):
+    g = _programs.jit(f, "test-f")
+    g(args(), Cfg(1.0, 2))
+    (entry,) = cache.glob("test-f-*")
+    entry.write_bytes(b"not a program")
+    _programs.clear_memo()
+    with pytest.warns(RuntimeWarning, match="cannot read"):
+        out = g(args(), Cfg(1.0, 2))
+    same(out, eqx.filter_jit(f)(args(), Cfg(1.0, 2)))
+    _programs.clear_memo()
+    loaded = _programs.STATS["loaded:test-f"]
+    g(args(), Cfg(1.0, 2))  # the entry was replaced by a readable one
+    assert _programs.STATS["loaded:test-f"] == loaded + 1
+
+
+def test_an_unwritable_directory_warns_and_runs(tmp_path, monkeypatch):
+    monkeypatch.setattr(_programs, "_MEMO", {})
+    monkeypatch.setattr(_programs, "_WARNED", set())
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setattr(_programs, "_DIR", blocker)  # entries would go under a regular file
+    with pytest.warns(RuntimeWarning, match="cannot write"):
+        out = _programs.jit(f, "test-f")(args(), Cfg(1.5, 2))
+    same(out, eqx.filter_jit(f)(args(), Cfg(1.5, 2)))
+
+
+class Opaque:  # the default repr names an address, not the value
+    __hash__ = object.__hash__
+
+
+def test_an_unstable_static_repr_is_not_cached(cache):
+    def k(x, o):
+        return x["a"] * 2.0
+
+    with pytest.warns(RuntimeWarning, match="no stable repr"):
+        out = _programs.jit(k, "test-k")(args(), Opaque())
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(args()["a"] * 2.0))
+    assert not list(cache.iterdir())
+
+
+def test_a_program_jax_export_cannot_serialise_falls_back(cache):
+    def with_callback(x):  # host callbacks cannot be exported
+        y = jax.pure_callback(lambda a: np.asarray(a) * 3.0,
+                              jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+        return y + 1.0
+
+    x = jnp.arange(3.0)
+    with pytest.warns(RuntimeWarning, match="cannot be exported"):
+        out = _programs.jit(with_callback, "test-cb")(x)
+    np.testing.assert_array_equal(np.asarray(out), np.arange(3.0) * 3.0 + 1.0)
+    assert not list(cache.iterdir())
+    assert _programs.STATS["fallback:test-cb"] >= 1
+
+
+def test_user_errors_are_raised_as_they_are(cache, recwarn):
+    def bad(x):
+        raise UserError("bad input: say what to fix")
+
+    with pytest.raises(UserError, match="say what to fix"):
+        _programs.jit(bad, "test-bad")(jnp.ones(2))
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_off_means_plain_filter_jit(tmp_path, monkeypatch):
+    monkeypatch.setattr(_programs, "_DIR", None)
+    out = _programs.jit(f, "test-f")(args(), Cfg(3.0, 1))
+    same(out, eqx.filter_jit(f)(args(), Cfg(3.0, 1)))
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(ValueError, match="letters, digits"):
+        _programs.jit(f, "bad name/../x")
+
+
+def test_a_sharded_program_round_trips(cache):
+    if len(jax.local_devices()) < 2:
+        pytest.skip("needs two CPU devices (tests/conftest.py makes them)")
+
+    def sharded(batch, scale):
+        return _devices.vmap_sharded(lambda r: jnp.cumsum(r) * scale, batch, shards=2)
+
+    batch = jnp.asarray(np.random.default_rng(1).normal(size=(4, 5)), jnp.float32)
+    g = _programs.jit(sharded, "test-sharded")
+    ref = eqx.filter_jit(sharded)(batch, 0.5)
+    same(g(batch, 0.5), ref)
+    _programs.clear_memo()
+    loaded = _programs.STATS["loaded:test-sharded"]
+    same(g(batch, 0.5), ref)
+    assert _programs.STATS["loaded:test-sharded"] == loaded + 1
+
+
+KEY_SCRIPT = textwrap.dedent("""
+    import jax, jax.numpy as jnp, numpy as np
+    from test_tune import small_spec
+    from tvsjax import _programs, config
+    from tvsjax import devices
+    from tvsjax.tuning import step as S
+    from tvsjax.tuning import validate as V
+    spec = small_spec()
+    job = config.build_job(spec.train)
+    cp0 = jax.tree.map(lambda a: a[0], job.scenarios.controller)
+    theta = S.init_theta(spec.names, cp0)
+    opt, _ = S.make_step(spec, job.sim_config)
+    objective, robust = S._static(spec)
+    items = tuple(sorted(spec.tune.items()))
+    b = spec.tune["batch_size"]
+    sc = V.take(job.scenarios, np.arange(b))
+    a = devices.uncommitted((theta, opt.init(theta)))
+    print(_programs.program_key("tuner-step", (*a, sc, jnp.ones(b), jnp.asarray(0.0),
+          jnp.asarray(True), job.sim_config, objective, robust, items)))
+""")
+
+
+def test_the_tuner_step_key_is_the_same_in_every_process():
+    # the key must not depend on addresses or hash seeds, or a warm start never finds its entry
+    keys = set()
+    for seed in ("1", "2"):
+        out = subprocess.run([sys.executable, "-c", KEY_SCRIPT], capture_output=True, text=True,
+                             env={**os.environ, "PYTHONHASHSEED": seed},
+                             cwd=Path(__file__).parent, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        keys.add(out.stdout.strip().splitlines()[-1])
+    assert len(keys) == 1 and len(keys.pop()) == 64
