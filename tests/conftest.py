@@ -98,11 +98,15 @@ def _release_compiled_programs():
     running the whole suite does not keep every module's compiled closed loops alive (the
     default run compiles dozens of large programs; holding all of them grew the process by
     several GiB). Later modules that need a program again load it from the session's
-    persistent compilation cache (above) when it took over a second to compile."""
+    persistent compilation cache (above) when it took over a second to compile, and the lowered
+    programs of the program cache (`tvsjax._programs`, in that directory) from disk."""
     yield
     import gc
 
+    from tvsjax import _programs
+
     jax.clear_caches()
+    _programs.clear_memo()
     gc.collect()
 
 

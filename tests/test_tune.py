@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tvsjax import UserError, cli, tune
+from tvsjax import UserError, _programs, cli, tune
+from tvsjax.tuning.step import programs_built
 
 # batch_size 3 on the suite's two devices: the minibatch is padded to 4 (a copy of its last
 # scenario, dropped before the loss). Chunking a device's slice (minibatches over 2 x 128 on CPU)
@@ -56,9 +57,9 @@ def small_spec(**tune_overrides):
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune_a")
-    traces0 = tune.TRACES["loss"]
+    built0 = programs_built()
     res = tune.run(small_spec(), out, progress=False, validate=False)
-    return res, out, tune.TRACES["loss"] - traces0
+    return res, out, programs_built() - built0
 
 
 def test_default_job_is_valid():
@@ -94,13 +95,30 @@ def test_bad_jobs_name_the_key(patch, key):
 
 def test_step_compiles_once_and_improves(uninterrupted):
     res, out, traces = uninterrupted
-    # one compilation serves every training step and every held-out evaluation
+    # one program (traced, or loaded from the session's program cache when an earlier module of
+    # this worker built it) serves every training step and every held-out evaluation
     assert traces == 1
     assert res.summary["nonfinite_gradients"] == 0
     hist = res.summary["history"]
     assert len(hist) == 4 and all(np.isfinite(h["loss"]) for h in hist)
     assert (out / "checkpoint.json").exists() and (out / "result.json").exists()
     assert (out / "loss_history.png").exists() and (out / "spline.png").exists()
+
+
+def test_a_warm_program_cache_skips_tracing(uninterrupted, tmp_path):
+    # what the next process finds: the step's lowered program in the cache directory (the
+    # in-memory programs forgotten), loaded instead of traced, with the same results
+    if _programs.directory() is None:
+        pytest.skip("the program cache is off (TVSJAX_COMPILATION_CACHE or TVSJAX_PROGRAM_CACHE)")
+    res_a, _, _ = uninterrupted
+    _programs.clear_memo()
+    traces0, loaded0 = tune.TRACES["loss"], _programs.STATS["loaded:tuner-step"]
+    res_b = tune.run(small_spec(), tmp_path, progress=False, validate=False)
+    assert tune.TRACES["loss"] == traces0
+    assert _programs.STATS["loaded:tuner-step"] == loaded0 + 1
+    for k in res_a.theta:
+        np.testing.assert_array_equal(np.asarray(res_a.theta[k]), np.asarray(res_b.theta[k]))
+    assert res_a.summary["history"] == res_b.summary["history"]
 
 
 def test_resume_reaches_the_same_result(uninterrupted, tmp_path):

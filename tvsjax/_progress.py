@@ -41,7 +41,9 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     """Switch on JAX's persistent compilation cache in `path` (default: the `CACHE_ENV`
     variable, else `default_cache_dir()`); "0", "off", "false" or "" in the variable switch it
     off. Returns the directory used, or None when off. Application entry points only (it sets
-    JAX's global configuration); programs compiling in under a second are not cached."""
+    JAX's global configuration); programs compiling in under a second are not cached. Also
+    enables the program cache (`tvsjax._programs`: lowered programs, so a warm start skips
+    tracing too) in `<path>/tvsjax-programs`, unless `TVSJAX_PROGRAM_CACHE` is "0"/"off"."""
     if path is None:
         env = os.environ.get(CACHE_ENV)
         if env is not None and cache_switched_off(env):
@@ -52,4 +54,8 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from tvsjax import _programs
+
+    if not cache_switched_off(os.environ.get(_programs.PROGRAM_CACHE_ENV, "on")):
+        _programs.enable(os.path.join(path, _programs.SUBDIR))
     return path

@@ -126,7 +126,7 @@ def run(spec: TuneSpec, out_dir, *, resume: bool = False, progress: bool = True,
             break
         rng = np.random.default_rng([tune["seed"], step])
         idx = rng.choice(n_train, size=batch, replace=False)
-        if TRACES["loss"] == traces0:
+        if calls == 0:  # the first call compiles (or loads the cached program)
             msg = f"compiling the tuner step for batch {batch}…"
             (tqdm.write(msg, file=sys.stderr) if progress else print(msg, file=sys.stderr))
         theta, opt_state, loss, _, finite = step_fn(

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from tvsjax import _programs
 from tvsjax import devices as _devices
 from tvsjax import params as _params
 from tvsjax import simulate as _sim
@@ -42,7 +43,13 @@ from tvsjax.controller import ControllerParams
 from tvsjax.tuning import objective as _obj
 
 TRACES = {"loss": 0}
-"""How often the loss has been traced (compiled) in this process."""
+"""How often the loss has been traced in this process (a step loaded from the program cache,
+`tvsjax._programs`, is not traced: `programs_built` counts both)."""
+
+
+def programs_built() -> int:
+    """Tuner programs traced or loaded from the program cache in this process."""
+    return TRACES["loss"] + _programs.STATS["loaded:tuner-step"]
 
 
 def init_theta(names, cp: ControllerParams) -> dict[str, jax.Array]:
@@ -146,9 +153,8 @@ def sharpness_at(tune: Mapping[str, Any], step: int) -> float:
     return float(n0 * (n1 / n0) ** min(frac, 1.0))
 
 
-@eqx.filter_jit
-def _step(theta, opt_state, scenarios, weights, sharpness, update, sim_config, objective,
-          robust, tune_items):
+def _step_impl(theta, opt_state, scenarios, weights, sharpness, update, sim_config, objective,
+               robust, tune_items):
     opt = make_optimizer(dict(tune_items))
     (loss, aux), grad = eqx.filter_value_and_grad(_loss, has_aux=True)(
         theta, scenarios, weights, sharpness, sim_config, objective, robust)
@@ -159,6 +165,11 @@ def _step(theta, opt_state, scenarios, weights, sharpness, update, sim_config, o
     theta = jax.tree.map(keep, new_theta, theta)
     opt_state = jax.tree.map(keep, new_state, opt_state)
     return theta, opt_state, loss, aux, finite
+
+
+_step = _programs.jit(_step_impl, "tuner-step")
+"""The compiled step; its lowered program is kept between runs where the entry point enabled
+the program cache (`tvsjax._programs`; the CLI does)."""
 
 
 def make_step(spec, sim_config: _sim.SimConfig):
