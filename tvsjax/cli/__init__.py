@@ -12,7 +12,9 @@ accept `--x64`, which `main` applies here, at the application entry point.
 Compilation cache: compiled programs are kept between runs in `~/.cache/tvsjax/jax` (or
 `$XDG_CACHE_HOME/tvsjax/jax`), so a repeated job does not compile again; `--no-compile-cache`
 or `TVSJAX_COMPILATION_CACHE=0` switches it off, `TVSJAX_COMPILATION_CACHE=DIR` moves it
-(`tvsjax._progress.enable_compilation_cache`).
+(`tvsjax._progress.enable_compilation_cache`). Its `tvsjax-programs` subdirectory keeps the
+tuner step's traced and lowered program (`tvsjax._programs`, `jax.export`), so a repeated tune
+job skips Python tracing as well; `TVSJAX_PROGRAM_CACHE=0` keeps only XLA's cache.
 
 XLA code generation: on jaxlib 0.10 `main` adds `--xla_cpu_use_fusion_emitters=false` to
 `XLA_FLAGS` before the first computation (about a third less compile time for the tuning
@@ -69,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-compile-cache",
         action="store_true",
-        help="do not keep compiled programs in the user cache (~/.cache/tvsjax/jax; "
-        "or set TVSJAX_COMPILATION_CACHE=0)",
+        help="do not keep compiled or lowered programs in the user cache "
+        "(~/.cache/tvsjax/jax; or set TVSJAX_COMPILATION_CACHE=0)",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
