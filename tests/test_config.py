@@ -62,7 +62,7 @@ def test_product_expansion_names_values_and_overrides():
 def test_round_trip_dump_load(tmp_path):
     text = (
         "[simulation]\nallocation = 'equal'\ndelay = 0.022\ndecimate = 2\n"
-        "noise = [0.1, 0.01, 0.5, 0.2]\ndevice_chunk = 64\n"
+        "noise = [0.1, 0.01, 0.5, 0.2]\ndevice_chunk = 64\nsave_substeps = true\n"
         "[car]\nmass = 300\n'tire.lambda_mux' = 0.9\ntire.lambda_muy = 0.95\nn_substeps = 4\n"
         "mu_road = [0.6, 0.7, 0.6, 0.7]\n"
         "[controller]\np_gain = 20\n'yaw_rmax[3]' = 1.5\n[driver]\nkp = 0.5\n"
@@ -76,6 +76,8 @@ def test_round_trip_dump_load(tmp_path):
     dumped = C.dump_config(cfg, header="a header\nsecond line")
     assert dumped.startswith("# a header\n# second line\n")
     assert cfg.simulation.device_chunk == 64 and C.build_job(cfg).sim_config.chunk == 64
+    assert C.build_job(cfg).sim_config.save_substeps is True
+    assert C.build_job(C.default_config()).sim_config.save_substeps is False  # SimConfig's default
     path = tmp_path / "resolved.toml"
     path.write_text(dumped)
     back = C.load_config(path)
@@ -93,6 +95,7 @@ BAD = [
     ("[simulation]\nnoise = [1, 2]\n" + STEP, "simulation.noise: expected 4 standard dev"),
     ("[simulation]\nnoise = [0, 0, -1, 0]\n" + STEP, "simulation.noise[2] = -1 is outside"),
     ("[simulation]\nx64 = 'yes'\n" + STEP, "simulation.x64: expected true or false"),
+    ("[simulation]\nsave_substeps = 1\n" + STEP, "simulation.save_substeps: expected true or f"),
     ("[simulation]\ndevice_chunk = -1\n" + STEP, "simulation.device_chunk = -1 must be >= 0"),
     ("[simulation]\ndevice_chunk = 1.5\n" + STEP, "simulation.device_chunk: expected an int"),
     ("[simulation]\nduration = 0\n" + STEP, "simulation.duration = 0 is outside"),

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.extend.core import jaxprs_in_params
 
 from tvsjax import manoeuvres as man
 from tvsjax import params
@@ -172,6 +173,68 @@ def _grad_check(duration, names):
 def test_gradients_match_finite_differences_2000_plant_steps(x64):
     # 5 s = 334 controller periods × 6 plant substeps = 2004 plant steps
     _grad_check(5.0, NAMES)
+
+
+def _substep_scans(jaxpr, n_substeps):
+    """How many `lax.scan`s of `n_substeps` iterations (plant substep chains) a jaxpr holds,
+    nested ones included."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan" and eqn.params["length"] == n_substeps:
+            count += 1
+        for sub in jaxprs_in_params(eqn.params):
+            count += _substep_scans(sub, n_substeps)
+    return count
+
+
+def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
+    """`SimConfig.save_substeps` (simulate module docstring, Reverse-mode memory): the gradient
+    runs each period's substep chain once forward and once transposed; without it the period's
+    recomputation in reverse mode runs the chain a third time. Counted in the traced program
+    (no compile): a regression such as an unnamed output of the substep scan brings the third
+    chain back without changing any value."""
+    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
+    sc = sim.Scenario.default(m)
+    n_sub = int(sc.plant.n_substeps)
+
+    def chains(save):
+        cfg = sim.SimConfig(duration=0.06, save_substeps=save)  # the trace's size is the same
+
+        def loss(mass):
+            return sim.simulate(params.set(sc, "plant.mass", mass), cfg).kpis["yaw_rms"]
+
+        return _substep_scans(jax.make_jaxpr(jax.grad(loss))(296.0).jaxpr, n_sub)
+
+    assert chains(True) == 2
+    assert chains(False) == 3
+
+
+@pytest.mark.slow
+def test_save_substeps_gives_the_same_gradient(x64):
+    """The stored substeps are the values the recomputation would produce: forward values are
+    identical and float64 gradients agree to rounding (the derivative itself is checked
+    against finite differences with the default, save_substeps=False, above)."""
+    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
+    sc = sim.Scenario.default(m)
+    th = jnp.asarray([float(params.get(sc, n)) for n in NAMES])
+
+    def both(theta):
+        out = []
+        for save in (True, False):
+            cfg = sim.SimConfig(duration=1.0, save_substeps=save)
+
+            def loss(theta, cfg=cfg):
+                s = sc
+                for i, name in enumerate(NAMES):
+                    s = params.set(s, name, theta[i])
+                return sim.simulate(s, cfg).kpis["yaw_rms"]
+
+            out.append(jax.value_and_grad(loss)(theta))
+        return out
+
+    (v1, g1), (v0, g0) = jax.jit(both)(th)
+    assert float(v1) == float(v0)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-9, atol=1e-12)
 
 
 def test_delay_line_plan():

@@ -143,7 +143,9 @@ the same function (float64 tuning gradients agree with the un-rematerialised one
 relative, the rounding of a recomputed forward amplified by the closed loop, as switching the
 per-period checkpoint of `simulate` gives). Measured (docs/timings.md, session 12; tuner loss
 value and gradient, 1024 turns × 10 s, 2 CPU devices, one process each): 27.0 → 22.2 s, first
-call 91 → 76 s, peak RSS 1.48 → 1.49 GiB.
+call 91 → 76 s, peak RSS 1.48 → 1.49 GiB. `step` names its substep carries and its result
+`SUBSTEP_CARRY`, so that a checkpoint around it may store them instead (`simulate`,
+"Reverse-mode memory").
 
 Why this file is long: the plant is one concept whose stages (loads, motors, wheel forces,
 linearisation, energy bookkeeping, pose) share its parameter, state and output types; each stage
@@ -159,6 +161,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import Array
+from jax.ad_checkpoint import checkpoint_name
 from jax.typing import ArrayLike
 
 from tvsjax import surface as _surface
@@ -1003,6 +1006,14 @@ def substep(
     return new, extra
 
 
+SUBSTEP_CARRY = "tvsjax.plant.substep_carry"
+"""The `checkpoint_name` (an identity) `step` gives each substep's carry (state and loads) and
+its own result (the new state and the last substep's outputs): a `jax.checkpoint` policy
+around `step` that saves this name stores them, and its recomputation in reverse mode then
+needs nothing from the substep chain, which is left out (`simulate.SAVE_SUBSTEPS`). All of
+them are needed: a scan's carry chain runs whole if any value it produces is not stored."""
+
+
 def step(
     params: PlantParams, state: PlantState, inputs: PlantInput, dt: ArrayLike
 ) -> tuple[PlantState, PlantOutput]:
@@ -1021,7 +1032,7 @@ def step(
     steer = WheelAngles.of(wheel_steer(p.steering, inputs.steer))  # once per step
 
     def body(carry, _):  # the next substep's loads carried: computed once (`SubstepLoads`)
-        st, loads = carry
+        st, loads = checkpoint_name(carry, SUBSTEP_CARRY)  # identity; for `simulate`'s policy
         new, extra = substep(p, st, inputs, steer, h, loads)
         return (new, substep_loads(p, new)), extra
 
@@ -1029,6 +1040,7 @@ def step(
     # rematerialised in reverse mode (module docstring, "Derivatives"); no effect on forward
     (new, _), extras = jax.lax.scan(jax.checkpoint(body), init, None, length=p.n_substeps)
     last = jax.tree_util.tree_map(lambda a: a[-1], extras)
+    new, last = checkpoint_name((new, last), SUBSTEP_CARRY)  # identity; see SUBSTEP_CARRY
     return new, step_output(p, state, new, last, steer, p.n_substeps * h)
 
 

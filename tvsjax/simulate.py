@@ -12,7 +12,15 @@ the whole thing, so N scenarios are one compiled call.
 Reverse-mode memory: each controller period is wrapped in `jax.checkpoint`, so the backward
 pass stores only the loop carry per period (tens of floats per scenario) and recomputes the
 period, instead of storing every intermediate of every substep; inside it, `dynamics.step`
-rematerialises each plant substep in turn (its module docstring, "Derivatives").
+rematerialises each plant substep in turn (its module docstring, "Derivatives"). With
+`SimConfig.save_substeps` (off by default) the period checkpoint also stores what
+`dynamics.step` names `SUBSTEP_CARRY`: each substep's state and loads and the step's result,
+~300 floats per scenario and period, so the recomputed period runs the controller but not the
+plant, and a gradient evaluates the plant twice instead of three times. Measured
+(docs/timings.md, session 15; the tuner's loss value and gradient, 1024 turns × 10 s, 2 CPU
+devices, one process each, two pairs): 19.5 → 16.5 s and 22.1 → 19.6 s (4.9× → 4.1× and 5.2×
+→ 4.6× the loss alone), peak RSS 1.42–1.45 → 2.16–2.17 GiB. Off by default because of that
+memory (issue 11 asks for at most 2 GB there); a job that has the memory turns it on.
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
@@ -91,6 +99,12 @@ class Scenario(eqx.Module):
         )
 
 
+SAVE_SUBSTEPS = jax.checkpoint_policies.save_only_these_names(_dyn.SUBSTEP_CARRY)
+"""The period checkpoint's policy with `SimConfig.save_substeps`: reverse mode stores each plant
+substep's carry and the step's result (`dynamics.SUBSTEP_CARRY`), so the period's
+recomputation skips the plant (module docstring, Reverse-mode memory)."""
+
+
 class SimConfig(eqx.Module):
     """Static settings of a simulation (the same for every scenario of a batch).
 
@@ -102,6 +116,11 @@ class SimConfig(eqx.Module):
       wheel speed [rad/s], acceleration [m/s²]); all 0 = perfect sensing.
     - `decimate`: keep every k-th controller step in the returned trace.
     - `checkpoint`: rematerialise each period in reverse mode (bounded memory).
+    - `save_substeps`: with `checkpoint`, reverse mode also stores each plant substep's state
+      and loads (~1.2 kB per scenario and period in float32) so that recomputing a period
+      skips the plant: a faster gradient for ~1.5x the memory (module docstring, Reverse-mode
+      memory; a job file's `simulation.save_substeps`). Off by default; no effect on forward
+      values.
     - `record_allocation`: also return every controller step's allocation problem
       (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
@@ -123,6 +142,7 @@ class SimConfig(eqx.Module):
     noise: tuple[float, float, float, float] = eqx.field(static=True, default=(0.0, 0.0, 0.0, 0.0))
     decimate: int = eqx.field(static=True, default=1)
     checkpoint: bool = eqx.field(static=True, default=True)
+    save_substeps: bool = eqx.field(static=True, default=False)
     record_allocation: bool = eqx.field(static=True, default=False)
     allocator: AllocatorConfig = AllocatorConfig()
     chunk: int | None = eqx.field(static=True, default=None)
@@ -357,7 +377,8 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
         )
         return new, (rec, cout.problem if config.record_allocation else None)
 
-    body = jax.checkpoint(period_step) if config.checkpoint else period_step
+    policy = SAVE_SUBSTEPS if config.save_substeps else None  # None: save nothing
+    body = jax.checkpoint(period_step, policy=policy) if config.checkpoint else period_step
     final, (trace, problems) = jax.lax.scan(body, carry0, jnp.arange(n_steps))
     window = jnp.minimum(man.duration, n_steps * period)
     kp = _kpis.compute(trace, window, man.t_event, cp.geometry.wheelbase)

@@ -39,7 +39,9 @@ SECTIONS = ("simulation", "car", "controller", "driver", "scenario", "ranges")
 ALLOCATIONS = ("differentiable", "exact", "equal")
 """Values of `simulation.allocation` (`tvsjax.controller.Allocation`)."""
 
-SIMULATION_KEYS = ("duration", "allocation", "delay", "decimate", "noise", "x64", "device_chunk")
+SIMULATION_KEYS = (
+    "duration", "allocation", "delay", "decimate", "noise", "x64", "device_chunk", "save_substeps"
+)
 """Keys of the `[simulation]` section."""
 
 SCENARIO_KEYS = ("kind", "name", "seed", "car", "controller", "driver")
@@ -70,6 +72,7 @@ class Simulation:
     noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     x64: bool = False
     device_chunk: int | None = None  # SimConfig.chunk; None: automatic
+    save_substeps: bool = False  # SimConfig.save_substeps: faster gradients, more memory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -409,10 +412,11 @@ def _simulation(d: Any) -> dict[str, Any]:
         out["noise"] = tuple(
             number(x, f"simulation.noise[{j}]", NONNEG) for j, x in enumerate(nz)
         )
-    if "x64" in d:
-        if not isinstance(d["x64"], bool):
-            raise UserError(f"simulation.x64: expected true or false, got {d['x64']!r}")
-        out["x64"] = d["x64"]
+    for key in ("x64", "save_substeps"):
+        if key in d:
+            if not isinstance(d[key], bool):
+                raise UserError(f"simulation.{key}: expected true or false, got {d[key]!r}")
+            out[key] = d[key]
     if "device_chunk" in d:
         out["device_chunk"] = integer(d["device_chunk"], "simulation.device_chunk", 0)
     return out
@@ -534,6 +538,7 @@ def build_job(cfg: Config) -> Job:
         noise=tuple(s.noise),
         decimate=s.decimate,
         chunk=s.device_chunk,
+        save_substeps=s.save_substeps,
     )
     base = _base_trees(cfg.car, cfg.controller, cfg.driver, cfg.ranges)
     cache: dict[str, Any] = {}
