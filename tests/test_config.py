@@ -78,6 +78,9 @@ def test_round_trip_dump_load(tmp_path):
     assert cfg.simulation.device_chunk == 64 and C.build_job(cfg).sim_config.chunk == 64
     assert C.build_job(cfg).sim_config.save_substeps is True
     assert C.build_job(C.default_config()).sim_config.save_substeps is False  # SimConfig's default
+    # the default is left out of resolved documents, so tune-job hashes of run directories
+    # written before the key existed still match (tvsjax.tuning.spec.TuneSpec.hash)
+    assert "save_substeps" not in C.to_document(C.default_config())["simulation"]
     path = tmp_path / "resolved.toml"
     path.write_text(dumped)
     back = C.load_config(path)

@@ -129,6 +129,8 @@ def to_document(cfg: Config) -> dict[str, Any]:
     sim["noise"] = list(sim["noise"])
     if sim["device_chunk"] is None:  # automatic (TOML has no null)
         del sim["device_chunk"]
+    if not sim["save_substeps"]:  # the default: resolved documents (and job hashes) as before
+        del sim["save_substeps"]
     doc: dict[str, Any] = {
         "simulation": sim,
         "car": dict(cfg.car),
