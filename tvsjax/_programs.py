@@ -187,7 +187,9 @@ class _Program:
         return eqx.combine(jax.tree.unflatten(self.out_tree, out), self.out_static)
 
 
-def _export(fn: Callable, name: str, leaves, treedef, static) -> _Program:
+def _export(fn: Callable, name: str, leaves, treedef, static) -> tuple[Any, Any, Any]:
+    """Trace and lower `fn` at these argument avals with `jax.export`: (the `Exported`, the output
+    structure of its array leaves, the output's static part)."""
     from jax import export
 
     box = {}
