@@ -16,7 +16,7 @@ The ratio column is (forward + reverse) / forward: what the gradient of that sta
 units of the stage. The machine is shared and noisy: compare only numbers from one run.
 
     python experiments/profile_gradient.py [--batch 1024] [--duration 1.0] [--repeats 5]
-        [--out runs/profile_gradient] [--smoke] [--stages-only]
+        [--out runs/profile_gradient] [--smoke] [--stages-only] [--save-substeps]
 """
 
 from __future__ import annotations
@@ -85,11 +85,12 @@ def _pair(prof, name, f, args, batch, repeats, n_diff, carried, scale=1.0):
             "with_reverse_kflop": both["flops"] / 1e3}
 
 
-def profile(batch: int, duration: float, repeats: int, loss: bool = True):
+def profile(batch: int, duration: float, repeats: int, loss: bool = True,
+            save_substeps: bool = False):
     prof = _load_profiler()
     bench = prof._load("bench_closed_loop")
     sc = bench.scenario_batch(batch, duration)
-    cfg = sim.SimConfig(duration=duration)
+    cfg = sim.SimConfig(duration=duration, save_substeps=save_substeps)
     period = float(sc.controller.period)
     res = sim.simulate_batch(sc, cfg)
     jax.block_until_ready(res)
@@ -168,7 +169,8 @@ def profile(batch: int, duration: float, repeats: int, loss: bool = True):
         t_g = prof._time(grad, (theta, sc, w), repeats)
         loops[gradient] = {"forward_s": t_f, "gradient_s": t_g, "ratio": t_g / t_f,
                            "gradient_first_call_s": compile_grad}
-    return {"batch": batch, "duration_s": duration, "n_substeps": n_sub, "stages": rows,
+    return {"batch": batch, "duration_s": duration, "n_substeps": n_sub,
+            "save_substeps": save_substeps, "stages": rows,
             "tuning_loss": loops, "backend": jax.default_backend()}
 
 
@@ -195,10 +197,14 @@ def main(argv=None):
     ap.add_argument("--smoke", action="store_true", help="tiny sizes")
     ap.add_argument("--stages-only", action="store_true",
                     help="skip the tuning loss (its two gradient programs take minutes to compile)")
+    ap.add_argument("--save-substeps", action="store_true",
+                    help="the tuning loss with SimConfig.save_substeps (the plant's substeps "
+                    "stored, not recomputed, in the period's recomputation)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.batch, args.duration, args.repeats = 2, 0.3, 1
-    rep = profile(args.batch, args.duration, args.repeats, loss=not args.stages_only)
+    rep = profile(args.batch, args.duration, args.repeats, loss=not args.stages_only,
+                  save_substeps=args.save_substeps)
     print_table(rep)
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "profile_gradient.json"), rep)
