@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import tomllib
+import types
 
 import equinox as eqx
 import jax
@@ -13,6 +15,7 @@ import numpy as np
 import pytest
 
 from tvsjax import UserError, _programs, cli, tune
+from tvsjax.tuning import step as tstep
 from tvsjax.tuning.step import programs_built
 
 # batch_size 3 on the suite's two devices: the minibatch is padded to 4 (a copy of its last
@@ -221,6 +224,84 @@ def test_default_gradient_is_the_frozen_jacobian_one_close_to_the_exact_one(x64)
     va = np.concatenate([np.ravel(g_f[n]) for n in spec.names])
     vb = np.concatenate([np.ravel(g_e[n]) for n in spec.names])
     assert float(va @ vb / (np.linalg.norm(va) * np.linalg.norm(vb))) > 0.999
+
+
+def _gradient_case(duration=None):
+    """(spec, args, names) for `_loss`/`_loss_and_grad`: the small job with unequal weights,
+    CVaR and the smoothness penalty in the loss, a minibatch of 3 (padded to 4 on the suite's
+    two devices) in chunks of 1, θ off zero."""
+    doc = tomllib.loads(SMALL)
+    doc["tune"].update(cvar_weight=1.0, cvar_level=0.4)
+    doc.setdefault("objective", {})["smoothness"] = 0.5
+    if duration is not None:
+        doc["simulation"]["duration"] = duration
+        for t in doc["train"] + doc["heldout"]:
+            t["duration"] = duration
+    spec = tune.parse_spec(doc)
+    assert "yaw_rmax" in spec.names  # the smoothness penalty has something to act on
+    job = tune._config.build_job(spec.train)
+    sc = tune._take(job.scenarios, [0, 1, 2])
+    cfg = dataclasses.replace(job.sim_config, chunk=1)
+    theta = tune.init_theta(spec.names, jax.tree.map(lambda a: a[0], sc.controller))
+    rng = np.random.default_rng(1)
+    theta = {k: v + 0.05 * rng.normal(size=np.shape(v)) for k, v in theta.items()}
+    objective, robust = tstep._static(spec)
+    return spec, (theta, sc, jnp.array([1.0, 2.0, 0.5]), jnp.asarray(2.0), cfg, objective, robust)
+
+
+def _both_gradients(args):
+    """The tuner's gradient and JAX's reverse mode through the whole loss, each through a jit
+    of a fresh closure (so neither shares a trace with another test's program)."""
+    theta, rest = args[0], args[1:]
+    per = jax.jit(lambda th: tstep._loss_and_grad(th, *rest))
+    whole = jax.jit(lambda th: jax.value_and_grad(lambda t: tstep._loss(t, *rest),
+                                                  has_aux=True)(th))
+    return per(theta), whole(theta)
+
+
+def _assert_same_gradient(spec, got, ref, rtol):
+    (loss, aux), g = got
+    (loss_ref, aux_ref), g_ref = ref
+    assert float(loss) == pytest.approx(float(loss_ref), rel=1e-12)
+    np.testing.assert_allclose(aux["objective"], aux_ref["objective"], rtol=1e-12)
+    for name in spec.names:
+        a, b = np.ravel(g[name]), np.ravel(g_ref[name])
+        assert np.all(np.isfinite(a)) and np.linalg.norm(b) > 0, name
+        assert np.linalg.norm(a - b) <= rtol * np.linalg.norm(b), name
+
+
+def test_per_scenario_gradient_composes_like_reverse_mode(x64, monkeypatch):
+    """The tuner's gradient (`_loss_and_grad`: each scenario's ∂total/∂θ computed inside its
+    chunk, combined through the aggregate's ∂L/∂total_i by the chain rule) against JAX's reverse
+    mode through the whole loss (`jax.value_and_grad` of `_loss`, the tuner's method before
+    session 16) with the closed loop replaced by a cheap smooth function of each scenario's
+    tuned controller values (so it compiles in seconds): the same derivative computed in
+    another order, so equal to float64 rounding (bound 1e-10), with unequal weights, CVaR, the
+    smoothness penalty, padding and chunks. The closed loop itself: the slow test below and the
+    finite-difference test above."""
+    spec, args = _gradient_case()
+
+    def surrogate(scenario, config):
+        cp = scenario.controller
+        c = 1.0 + jnp.tanh(scenario.manoeuvre.v0 / 10.0 - 1.0)  # differs per scenario
+        x = sum(jnp.sum(jnp.sin(c * jnp.asarray(tstep._params.get(cp, n)))) for n in spec.names)
+        return types.SimpleNamespace(kpis={"x": x}, status=jnp.int32(0))
+
+    monkeypatch.setattr(tstep._sim, "simulate", surrogate)
+    monkeypatch.setattr(tstep._obj, "scenario_objective",
+                        lambda res, s, w: (res.kpis["x"] ** 2, {"x": res.kpis["x"]}))
+    got, ref = _both_gradients(args)
+    assert len(set(np.round(np.asarray(got[0][1]["objective"]), 9))) == 3
+    _assert_same_gradient(spec, got, ref, rtol=1e-10)
+
+
+@pytest.mark.slow
+def test_per_scenario_gradient_is_reverse_mode_through_the_closed_loop(x64):
+    """As above, through the closed loop (the small job at 0.4 s; ~70 s of compilation):
+    equal to float64 rounding (measured 1e-12 relative on the default job; bound 1e-9)."""
+    spec, args = _gradient_case(duration=0.4)
+    got, ref = _both_gradients(args)
+    _assert_same_gradient(spec, got, ref, rtol=1e-9)
 
 
 def test_cli_show_config_and_errors(tmp_path, capsys):

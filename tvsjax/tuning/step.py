@@ -16,6 +16,15 @@ on CPU, each device's slice runs in chunks of `simulate.CPU_CHUNK` (`SimConfig.c
 `simulate.simulate_batch` does; a minibatch that does not fill the devices' slices and chunks
 is padded with copies of its last scenario that are dropped before the loss is aggregated.
 
+**Gradient by scenario** (`_loss_and_grad`): each scenario's objective J_i and its gradient
+∂J_i/∂θ are computed together where the scenario runs (its device's slice, its chunk: the
+chunk's reverse pass right after its forward pass), and the minibatch's gradient is the chain
+rule through the aggregate, ∂L/∂θ = Σ_i (∂L/∂J_i)(∂J_i/∂θ) + ∂reg/∂θ. That is the derivative
+JAX's reverse mode gives through the whole loss (tests/test_tune.py checks them against each
+other), but reverse mode through the loop over chunks would keep every chunk's residuals
+until the backward pass reaches it; here only one chunk's live at a time, so the gradient's
+memory grows with the chunk, not with the minibatch (docs/timings.md, session 16).
+
 **Derivative** (`tune.gradient`, `tvsjax.tuning.spec.GRADIENTS`): by default the plant's
 integrator is switched to `frozen_jacobian` for the loss (`PlantParams.with_integrator`), which
 leaves every forward value as it is and holds the W-method's W constant in reverse mode (no
@@ -73,42 +82,82 @@ def _smoothness(theta, cp_base, weight):
     return 0.0
 
 
-def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
-    TRACES["loss"] += 1
-    w = dict(objective)
-    level, cvar_weight, gradient = robust
-    if gradient == "frozen_jacobian":  # the same forward values; W held in reverse mode
+def _per_scenario(theta, scenarios, sharpness, sim_config, w, robust, with_gradient):
+    """Each scenario's objective `total` [-] and aux (terms, KPIs, status), and with
+    `with_gradient` its own gradient ∂total/∂θ (a θ-shaped tree per scenario), computed where
+    the scenario runs: inside its device's slice and chunk, the chunk's reverse pass right
+    after its forward pass. The batch is padded to whole slices and chunks by repeating its
+    last scenario; the copies are dropped here."""
+    if robust[2] == "frozen_jacobian":  # the same forward values; W held in reverse mode
         plant = scenarios.plant
         frozen = dataclasses.replace(plant.integrator, frozen_jacobian=True)
         scenarios = eqx.tree_at(lambda s: s.plant, scenarios, plant.with_integrator(frozen))
 
     def one(s):
-        cp = apply_theta(s.controller, theta)
-        cp = eqx.tree_at(lambda c: c.yaw_sharpness, cp, jnp.asarray(sharpness, float))
-        res = _sim.simulate(eqx.tree_at(lambda q: q.controller, s, cp), sim_config)
-        total, terms = _obj.scenario_objective(res, s, w)
-        return total, terms, res.kpis, res.status
+        def total_of(th):
+            cp = apply_theta(s.controller, th)
+            cp = eqx.tree_at(lambda c: c.yaw_sharpness, cp, jnp.asarray(sharpness, float))
+            res = _sim.simulate(eqx.tree_at(lambda q: q.controller, s, cp), sim_config)
+            total, terms = _obj.scenario_objective(res, s, w)
+            return total, (terms, res.kpis, res.status)
 
-    # vmap over devices and cache-sized chunks; the batch padded to whole slices and chunks by
-    # repeating its last scenario, whose copies are dropped before anything is aggregated (so
-    # they get no gradient)
+        if with_gradient:
+            (total, aux), g = jax.value_and_grad(total_of, has_aux=True)(theta)
+            return total, aux, g
+        total, aux = total_of(theta)
+        return total, aux, None
+
     n = _devices.batch_size(scenarios)
     shards = _devices.n_shards(n, exact=False)
     chunk = _sim.chunk_size(n, sim_config, shards)
     padded, _ = _devices.pad_batch(scenarios, shards * max(chunk, 1))
     out = _devices.vmap_sharded(one, padded, shards, chunk)
-    total, terms, kpis, status = _devices.unpad(out, n)
-    mean = jnp.sum(weights * total) / jnp.maximum(jnp.sum(weights), 1e-12)
-    loss = mean
+    return _devices.unpad(out, n)
+
+
+def _aggregate(total, weights, theta, base, w, robust):
+    """The minibatch's loss from its scenarios' objectives `total`: weighted mean
+    + cvar_weight·CVaR + the smoothness penalty on θ (module docstring)."""
+    level, cvar_weight, _ = robust
+    loss = jnp.sum(weights * total) / jnp.maximum(jnp.sum(weights), 1e-12)
     if cvar_weight:
         loss = loss + cvar_weight * _obj.cvar(total, weights, level)
+    return loss + _smoothness(theta, base, w["smoothness"])
+
+
+def _aux(total, scenario_aux):
+    terms, kpis, status = scenario_aux
+    return {"objective": total, "terms": terms, "kpis": kpis, "status": status}
+
+
+def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
+    """(loss, aux) of θ on a minibatch (no gradient)."""
+    TRACES["loss"] += 1
+    w = dict(objective)
+    total, scenario_aux, _ = _per_scenario(theta, scenarios, sharpness, sim_config, w, robust,
+                                           with_gradient=False)
     base = jax.tree.map(lambda a: a[0], scenarios.controller)
-    reg = _smoothness(theta, base, w["smoothness"])
-    aux = {"objective": total, "terms": terms, "kpis": kpis, "status": status}
-    return loss + reg, aux
+    return _aggregate(total, weights, theta, base, w, robust), _aux(total, scenario_aux)
 
 
-_loss_and_grad_jit = eqx.filter_jit(eqx.filter_value_and_grad(_loss, has_aux=True))
+def _loss_and_grad(theta, scenarios, weights, sharpness, sim_config, objective, robust):
+    """((loss, aux), ∂loss/∂θ) by the chain rule through the aggregate,
+    ∂L/∂θ = Σ_i ∂L/∂total_i · ∂total_i/∂θ + ∂L/∂θ|_total, with each scenario's gradient from
+    `_per_scenario`: the derivative reverse mode gives through the whole minibatch, but no
+    chunk's residuals outlive its own reverse pass, so memory grows with the chunk, not the
+    minibatch (docs/timings.md, session 16)."""
+    TRACES["loss"] += 1
+    w = dict(objective)
+    total, scenario_aux, g = _per_scenario(theta, scenarios, sharpness, sim_config, w, robust,
+                                           with_gradient=True)
+    base = jax.tree.map(lambda a: a[0], scenarios.controller)
+    loss, (d_total, d_theta) = jax.value_and_grad(_aggregate, argnums=(0, 2))(
+        total, weights, theta, base, w, robust)
+    grad = jax.tree.map(lambda gi, gr: jnp.tensordot(d_total, gi, axes=1) + gr, g, d_theta)
+    return (loss, _aux(total, scenario_aux)), grad
+
+
+_loss_and_grad_jit = eqx.filter_jit(_loss_and_grad)
 
 
 def _static(spec):
@@ -156,8 +205,8 @@ def sharpness_at(tune: Mapping[str, Any], step: int) -> float:
 def _step_impl(theta, opt_state, scenarios, weights, sharpness, update, sim_config, objective,
                robust, tune_items):
     opt = make_optimizer(dict(tune_items))
-    (loss, aux), grad = eqx.filter_value_and_grad(_loss, has_aux=True)(
-        theta, scenarios, weights, sharpness, sim_config, objective, robust)
+    (loss, aux), grad = _loss_and_grad(theta, scenarios, weights, sharpness, sim_config,
+                                       objective, robust)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grad)]))
     updates, new_state = opt.update(grad, opt_state, theta)
     new_theta = optax.apply_updates(theta, updates)
