@@ -69,6 +69,31 @@ def test_a_slice_that_is_not_whole_chunks_is_refused():
         jax.jit(lambda b: devices.vmap_sharded(lambda v: 2 * v, b, shards, chunk=3))(jnp.ones(10))
 
 
+@pytest.mark.parametrize("chunk", [0, 2, 4])
+def test_map_reduce_sharded_keeps_items_in_order_and_sums_every_chunk_once(chunk):
+    """map_reduce_sharded over 8 items split over the suite's two devices (chunk 2: two chunks
+    of 2 per device; 4: the whole slice; 0: no chunking): per-item outputs in the batch's
+    order, the reduced output summed over every chunk and device exactly once; with a
+    gradient inside each chunk (the tuner's use), the summed chunk gradients equal the
+    gradient of the whole sum. Closed forms, exact in float32 (small integers)."""
+    x = jnp.arange(8.0)
+    shards = devices.n_shards(8, exact=True)
+
+    def fn(b):
+        xs, static = b["x"], b["k"]
+        val, g = jax.value_and_grad(lambda w: jnp.sum(w * xs + w * w))(jnp.float32(3.0))
+        return static * xs, {"value": val, "dw": g}
+
+    per_item, summed = jax.jit(
+        lambda v: devices.map_reduce_sharded(fn, {"x": v, "k": 2.0}, shards, chunk))(x)
+    np.testing.assert_array_equal(per_item, 2.0 * np.arange(8.0))
+    # sum(3 x + 9) over the chunks = 3*28 + 9*8 = 156; d/dw = sum(x + 2w) = 28 + 48 = 76
+    assert float(summed["value"]) == 156.0
+    assert float(summed["dw"]) == 76.0
+    with pytest.raises(ValueError, match="whole number of chunks"):
+        jax.jit(lambda v: devices.map_reduce_sharded(fn, {"x": v, "k": 2.0}, shards, 3))(x)
+
+
 def test_map_sharded_takes_a_pytree_with_static_leaves():
     batch = {"v": jnp.arange(4.0), "k": 2.0}
 

@@ -226,12 +226,12 @@ def test_default_gradient_is_the_frozen_jacobian_one_close_to_the_exact_one(x64)
     assert float(va @ vb / (np.linalg.norm(va) * np.linalg.norm(vb))) > 0.999
 
 
-def _gradient_case(duration=None):
-    """(spec, args, names) for `_loss`/`_loss_and_grad`: the small job with unequal weights,
-    CVaR and the smoothness penalty in the loss, a minibatch of 3 (padded to 4 on the suite's
-    two devices) in chunks of 1, θ off zero."""
+def _gradient_case(cvar_weight, duration=None):
+    """(spec, args) for `_loss`/`_loss_and_grad`: the small job with unequal weights, the
+    smoothness penalty and CVaR at `cvar_weight` in the loss, a minibatch of 3 (padded to 4 on
+    the suite's two devices) in chunks of 1, θ off zero."""
     doc = tomllib.loads(SMALL)
-    doc["tune"].update(cvar_weight=1.0, cvar_level=0.4)
+    doc["tune"].update(cvar_weight=cvar_weight, cvar_level=0.4)
     doc.setdefault("objective", {})["smoothness"] = 0.5
     if duration is not None:
         doc["simulation"]["duration"] = duration
@@ -270,16 +270,17 @@ def _assert_same_gradient(spec, got, ref, rtol):
         assert np.linalg.norm(a - b) <= rtol * np.linalg.norm(b), name
 
 
-def test_per_scenario_gradient_composes_like_reverse_mode(x64, monkeypatch):
-    """The tuner's gradient (`_loss_and_grad`: each scenario's ∂total/∂θ computed inside its
-    chunk, combined through the aggregate's ∂L/∂total_i by the chain rule) against JAX's reverse
-    mode through the whole loss (`jax.value_and_grad` of `_loss`, the tuner's method before
-    session 16) with the closed loop replaced by a cheap smooth function of each scenario's
-    tuned controller values (so it compiles in seconds): the same derivative computed in
-    another order, so equal to float64 rounding (bound 1e-10), with unequal weights, CVaR, the
-    smoothness penalty, padding and chunks. The closed loop itself: the slow test below and the
-    finite-difference test above."""
-    spec, args = _gradient_case()
+@pytest.mark.parametrize("cvar_weight", [0.0, 1.0])
+def test_gradient_by_chunk_composes_like_reverse_mode(cvar_weight, x64, monkeypatch):
+    """The tuner's gradient (`_loss_and_grad`: each chunk's part of the chain rule through the
+    aggregate computed inside the chunk, by chunk for the mean loss and by scenario with CVaR)
+    against JAX's reverse mode through the whole loss (`jax.value_and_grad` of `_loss`, the
+    tuner's method before session 16), with the closed loop replaced by a cheap smooth
+    function of each scenario's tuned controller values (so it compiles in seconds): the same
+    derivative computed in another order, so equal to float64 rounding (bound 1e-10), with
+    unequal weights, CVaR (at `cvar_weight`), the smoothness penalty, padding and chunks. The
+    closed loop itself: the slow test below and the finite-difference test above."""
+    spec, args = _gradient_case(cvar_weight)
 
     def surrogate(scenario, config):
         cp = scenario.controller
@@ -296,10 +297,11 @@ def test_per_scenario_gradient_composes_like_reverse_mode(x64, monkeypatch):
 
 
 @pytest.mark.slow
-def test_per_scenario_gradient_is_reverse_mode_through_the_closed_loop(x64):
-    """As above, through the closed loop (the small job at 0.4 s; ~70 s of compilation):
+@pytest.mark.parametrize("cvar_weight", [0.0, 1.0])
+def test_gradient_by_chunk_is_reverse_mode_through_the_closed_loop(cvar_weight, x64):
+    """As above, through the closed loop (the small job at 0.4 s; ~70 s of compilation each):
     equal to float64 rounding (measured 1e-12 relative on the default job; bound 1e-9)."""
-    spec, args = _gradient_case(duration=0.4)
+    spec, args = _gradient_case(cvar_weight, duration=0.4)
     got, ref = _both_gradients(args)
     _assert_same_gradient(spec, got, ref, rtol=1e-9)
 

@@ -30,8 +30,8 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-__all__ = ["AXIS", "batch_size", "map_sharded", "n_shards", "pad_batch", "uncommitted", "unpad",
-           "vmap_sharded"]  # fmt: skip
+__all__ = ["AXIS", "batch_size", "map_reduce_sharded", "map_sharded", "n_shards", "pad_batch",
+           "uncommitted", "unpad", "vmap_sharded"]  # fmt: skip
 
 AXIS = "batch"
 """Name of the mesh axis a batch is split along."""
@@ -119,6 +119,39 @@ def map_sharded(local: Callable, batch: Any, shards: int) -> Any:
         body, mesh=_mesh(shards), in_specs=P(AXIS), out_specs=P(AXIS), check_vma=False
     )
     return sharded(arrays)
+
+
+def map_reduce_sharded(fn: Callable, batch: Any, shards: int, chunk: int = 0) -> tuple[Any, Any]:
+    """`fn` applied to chunks of a batch split over `shards` devices, for use inside `jit`:
+    `fn(chunk_batch) -> (per_item, summed)`, where `per_item`'s leaves have the chunk's leading
+    axis and `summed`'s leaves do not. Returns `per_item` for the whole batch (in order) and the
+    sum of `summed` over every chunk and device. Each device's slice runs as a loop over chunks
+    of `chunk` (`jax.lax.map`; 0 or at least the slice: the slice in one call), so the batch
+    must be padded to a multiple of `shards * chunk` (`pad_batch`) when chunking.
+
+    For a reverse pass per chunk (the tuner's gradient, `tvsjax.tuning.step`): `fn` computes
+    the chunk's forward and backward pass, and nothing of one chunk's pass is kept while the
+    next runs, unlike reverse mode through `vmap_sharded`'s loop over chunks, which keeps every
+    chunk's residuals until the backward pass reaches it."""
+
+    def local(b):
+        n = batch_size(b)
+        k = chunk if 0 < chunk < n else n
+        if n % k:
+            raise ValueError(f"a device's slice of {n} is not a whole number of chunks of {k}: "
+                             "pad the batch to a multiple of shards * chunk")
+        if k == n:
+            per_item, summed = fn(b)
+        else:
+            arrays, static = eqx.partition(b, eqx.is_array)
+            chunks = jax.tree.map(lambda a: a.reshape((n // k, k) + a.shape[1:]), arrays)
+            per_item, summed = jax.lax.map(lambda a: fn(eqx.combine(a, static)), chunks)
+            per_item = jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), per_item)
+            summed = jax.tree.map(lambda a: a.sum(axis=0), summed)
+        return per_item, jax.tree.map(lambda a: a[None], summed)  # one row per device
+
+    per_item, summed = map_sharded(local, batch, shards)
+    return per_item, jax.tree.map(lambda a: a.sum(axis=0), summed)
 
 
 def uncommitted(tree: Any) -> Any:

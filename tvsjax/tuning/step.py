@@ -16,14 +16,19 @@ on CPU, each device's slice runs in chunks of `simulate.CPU_CHUNK` (`SimConfig.c
 `simulate.simulate_batch` does; a minibatch that does not fill the devices' slices and chunks
 is padded with copies of its last scenario that are dropped before the loss is aggregated.
 
-**Gradient by scenario** (`_loss_and_grad`): each scenario's objective J_i and its gradient
-∂J_i/∂θ are computed together where the scenario runs (its device's slice, its chunk: the
-chunk's reverse pass right after its forward pass), and the minibatch's gradient is the chain
-rule through the aggregate, ∂L/∂θ = Σ_i (∂L/∂J_i)(∂J_i/∂θ) + ∂reg/∂θ. That is the derivative
-JAX's reverse mode gives through the whole loss (tests/test_tune.py checks them against each
-other), but reverse mode through the loop over chunks would keep every chunk's residuals
-until the backward pass reaches it; here only one chunk's live at a time, so the gradient's
-memory grows with the chunk, not with the minibatch (docs/timings.md, session 16).
+**Gradient by chunk** (`_loss_and_grad`): the minibatch's gradient is the chain rule through
+the aggregate, ∂L/∂θ = Σ_i (∂L/∂J_i)(∂J_i/∂θ) + ∂reg/∂θ, with each chunk's part computed where
+the chunk runs, its reverse pass right after its forward pass. With the mean loss ∂L/∂J_i =
+w_i/Σw is known beforehand, so each chunk differentiates Σ_(i∈chunk) (w_i/Σw) J_i; with CVaR
+(`cvar_weight` > 0) ∂L/∂J_i needs every J_i, so each scenario's ∂J_i/∂θ is kept and combined
+after the loop (measured on the default job's minibatch: 4.6 s more to compile, the same step
+time, and float32 gradients that differ from the chunk-sum's by up to ~2 %: the closed loop
+amplifies rounding). Either is the derivative JAX's reverse mode gives through the whole loss
+(tests/test_tune.py checks them against each other), but reverse mode through the loop over
+chunks would keep every chunk's residuals until the backward pass reached it; here one
+chunk's live at a time, so the gradient's memory grows with the chunk, not with the minibatch
+(docs/timings.md, session 16). With the mean loss the values are those of reverse mode
+through the whole loss to every printed digit (the default job's step; 1024 × 10 s).
 
 **Derivative** (`tune.gradient`, `tvsjax.tuning.spec.GRADIENTS`): by default the plant's
 integrator is switched to `frozen_jacobian` for the loss (`PlantParams.with_integrator`), which
@@ -82,37 +87,68 @@ def _smoothness(theta, cp_base, weight):
     return 0.0
 
 
-def _per_scenario(theta, scenarios, sharpness, sim_config, w, robust, with_gradient):
-    """Each scenario's objective `total` [-] and aux (terms, KPIs, status), and with
-    `with_gradient` its own gradient ∂total/∂θ (a θ-shaped tree per scenario), computed where
-    the scenario runs: inside its device's slice and chunk, the chunk's reverse pass right
-    after its forward pass. The batch is padded to whole slices and chunks by repeating its
-    last scenario; the copies are dropped here."""
+def _prepare(scenarios, sim_config, robust):
+    """The minibatch with the derivative's integrator (`tune.gradient`), padded to whole device
+    slices and chunks by repeating its last scenario (the copies are dropped after the loop),
+    with its length, device count and chunk size."""
     if robust[2] == "frozen_jacobian":  # the same forward values; W held in reverse mode
         plant = scenarios.plant
         frozen = dataclasses.replace(plant.integrator, frozen_jacobian=True)
         scenarios = eqx.tree_at(lambda s: s.plant, scenarios, plant.with_integrator(frozen))
-
-    def one(s):
-        def total_of(th):
-            cp = apply_theta(s.controller, th)
-            cp = eqx.tree_at(lambda c: c.yaw_sharpness, cp, jnp.asarray(sharpness, float))
-            res = _sim.simulate(eqx.tree_at(lambda q: q.controller, s, cp), sim_config)
-            total, terms = _obj.scenario_objective(res, s, w)
-            return total, (terms, res.kpis, res.status)
-
-        if with_gradient:
-            (total, aux), g = jax.value_and_grad(total_of, has_aux=True)(theta)
-            return total, aux, g
-        total, aux = total_of(theta)
-        return total, aux, None
-
     n = _devices.batch_size(scenarios)
     shards = _devices.n_shards(n, exact=False)
     chunk = _sim.chunk_size(n, sim_config, shards)
     padded, _ = _devices.pad_batch(scenarios, shards * max(chunk, 1))
-    out = _devices.vmap_sharded(one, padded, shards, chunk)
-    return _devices.unpad(out, n)
+    return padded, n, shards, chunk
+
+
+def _scenario_total(theta, s, sharpness, sim_config, w):
+    """One scenario's objective [-] and (terms, KPIs, status) under θ."""
+    cp = apply_theta(s.controller, theta)
+    cp = eqx.tree_at(lambda c: c.yaw_sharpness, cp, jnp.asarray(sharpness, float))
+    res = _sim.simulate(eqx.tree_at(lambda q: q.controller, s, cp), sim_config)
+    total, terms = _obj.scenario_objective(res, s, w)
+    return total, (terms, res.kpis, res.status)
+
+
+def _per_scenario(theta, scenarios, sharpness, sim_config, w, robust, with_gradient):
+    """Each scenario's objective `total` and aux (terms, KPIs, status), and with
+    `with_gradient` its own gradient ∂total/∂θ (a θ-shaped tree per scenario), computed where
+    the scenario runs (its device's slice and chunk, the chunk's reverse pass right after its
+    forward pass)."""
+    padded, n, shards, chunk = _prepare(scenarios, sim_config, robust)
+
+    def one(s):
+        if with_gradient:
+            (total, aux), g = jax.value_and_grad(_scenario_total, has_aux=True)(
+                theta, s, sharpness, sim_config, w)
+            return total, aux, g
+        total, aux = _scenario_total(theta, s, sharpness, sim_config, w)
+        return total, aux, None
+
+    return _devices.unpad(_devices.vmap_sharded(one, padded, shards, chunk), n)
+
+
+def _weighted_by_chunk(theta, scenarios, coef, sharpness, sim_config, w, robust):
+    """Each scenario's objective and aux, and Σ_i coef_i ∂total_i/∂θ: every chunk's gradient
+    of its own coefficient-weighted sum, computed where it runs (forward and reverse pass
+    together) and summed over the chunks and devices (`devices.map_reduce_sharded`)."""
+    padded, n, shards, chunk = _prepare(scenarios, sim_config, robust)
+    coef = jnp.concatenate([coef, jnp.zeros(_devices.batch_size(padded) - n, coef.dtype)])
+
+    def chunk_fn(b):
+        sc, c = b
+
+        def weighted(th):
+            total, aux = jax.vmap(lambda s: _scenario_total(th, s, sharpness, sim_config, w))(sc)
+            return jnp.sum(c * total), (total, aux)
+
+        (_, per_item), g = jax.value_and_grad(weighted, has_aux=True)(theta)
+        return per_item, g
+
+    per_item, g = _devices.map_reduce_sharded(chunk_fn, (padded, coef), shards, chunk)
+    total, aux = _devices.unpad(per_item, n)
+    return total, aux, g
 
 
 def _aggregate(total, weights, theta, base, w, robust):
@@ -141,19 +177,28 @@ def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
 
 
 def _loss_and_grad(theta, scenarios, weights, sharpness, sim_config, objective, robust):
-    """((loss, aux), ∂loss/∂θ) by the chain rule through the aggregate,
-    ∂L/∂θ = Σ_i ∂L/∂total_i · ∂total_i/∂θ + ∂L/∂θ|_total, with each scenario's gradient from
-    `_per_scenario`: the derivative reverse mode gives through the whole minibatch, but no
-    chunk's residuals outlive its own reverse pass, so memory grows with the chunk, not the
-    minibatch (docs/timings.md, session 16)."""
+    """((loss, aux), ∂loss/∂θ) by the chain rule through the aggregate (module docstring,
+    Gradient by chunk): with the mean loss (`cvar_weight` = 0) ∂L/∂total_i = w_i/Σw is known
+    before the loop, so each chunk differentiates its own weighted sum (`_weighted_by_chunk`,
+    the same program as reverse mode through an unchunked slice); with CVaR it depends on
+    every scenario's objective, so each scenario's gradient is kept (`_per_scenario`) and
+    combined after the loop."""
     TRACES["loss"] += 1
     w = dict(objective)
-    total, scenario_aux, g = _per_scenario(theta, scenarios, sharpness, sim_config, w, robust,
-                                           with_gradient=True)
     base = jax.tree.map(lambda a: a[0], scenarios.controller)
-    loss, (d_total, d_theta) = jax.value_and_grad(_aggregate, argnums=(0, 2))(
-        total, weights, theta, base, w, robust)
-    grad = jax.tree.map(lambda gi, gr: jnp.tensordot(d_total, gi, axes=1) + gr, g, d_theta)
+    if robust[1]:  # CVaR: ∂L/∂total_i known only after the loop
+        total, scenario_aux, g = _per_scenario(theta, scenarios, sharpness, sim_config, w,
+                                               robust, with_gradient=True)
+        loss, (d_total, d_theta) = jax.value_and_grad(_aggregate, argnums=(0, 2))(
+            total, weights, theta, base, w, robust)
+        g = jax.tree.map(lambda gi: jnp.tensordot(d_total, gi, axes=1), g)
+    else:
+        coef = weights / jnp.maximum(jnp.sum(weights), 1e-12)  # ∂(weighted mean)/∂total_i
+        total, scenario_aux, g = _weighted_by_chunk(theta, scenarios, coef, sharpness,
+                                                    sim_config, w, robust)
+        loss, d_theta = jax.value_and_grad(_aggregate, argnums=2)(
+            total, weights, theta, base, w, robust)
+    grad = jax.tree.map(jnp.add, g, d_theta)
     return (loss, _aux(total, scenario_aux)), grad
 
 
