@@ -19,8 +19,11 @@ rematerialises each plant substep in turn (its module docstring, "Derivatives").
 plant, and a gradient evaluates the plant twice instead of three times. Measured
 (docs/timings.md, session 15; the tuner's loss value and gradient, 1024 turns × 10 s, 2 CPU
 devices, one process each, two pairs): 19.5 → 16.5 s and 22.1 → 19.6 s (4.9× → 4.1× and 5.2×
-→ 4.6× the loss alone), peak RSS 1.42–1.45 → 2.16–2.17 GiB. Off by default because of that
-memory (issue 11 asks for at most 2 GB there); a job that has the memory turns it on.
+→ 4.6× the loss alone), peak RSS 1.42–1.45 → 2.16–2.17 GiB with reverse mode through the whole
+minibatch. The tuner now differentiates chunk by chunk (`tvsjax.tuning.step`, session 16), so
+only one chunk's stored substeps are live at a time: 1.35 → 1.50 GiB there, the gradient 4.4×
+the loss alone with the option and 4.9× without (3.8–4.4× and 4.7–5.4× over five runs). Off
+by default (no gain on the default job's small minibatch, session 15).
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
@@ -118,7 +121,7 @@ class SimConfig(eqx.Module):
     - `checkpoint`: rematerialise each period in reverse mode (bounded memory).
     - `save_substeps`: with `checkpoint`, reverse mode also stores each plant substep's state
       and loads (~1.2 kB per scenario and period in float32) so that recomputing a period
-      skips the plant: a faster gradient for ~1.5x the memory (module docstring, Reverse-mode
+      skips the plant: a faster gradient for more memory (module docstring, Reverse-mode
       memory; a job file's `simulation.save_substeps`). Off by default; no effect on forward
       values.
     - `record_allocation`: also return every controller step's allocation problem

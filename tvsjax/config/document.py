@@ -56,8 +56,8 @@ x64 = false                    # float64 (slower)
 # device_chunk = 128           # scenarios vectorised together on a device: a larger slice
                                #   runs as a loop over chunks inside the compiled call; 0 = the
                                #   whole slice; default 128 on CPU devices, the slice on GPUs
-save_substeps = false          # gradients: true stores each plant substep per period (11-16 %
-                               #   faster, ~1.5x the memory; no effect on forward values)
+save_substeps = false          # gradients: true stores each plant substep per period (5-20 %
+                               #   faster at large batches, more memory; no effect on values)
 
 [car]           # plant overrides by name (tvsjax.dynamics.PlantParams), for example:
 # mass = 296.0                 # [kg] including the driver
