@@ -179,8 +179,8 @@ def _loss(theta, scenarios, weights, sharpness, sim_config, objective, robust):
 def _loss_and_grad(theta, scenarios, weights, sharpness, sim_config, objective, robust):
     """((loss, aux), ∂loss/∂θ) by the chain rule through the aggregate (module docstring,
     Gradient by chunk): with the mean loss (`cvar_weight` = 0) ∂L/∂total_i = w_i/Σw is known
-    before the loop, so each chunk differentiates its own weighted sum (`_weighted_by_chunk`,
-    the same program as reverse mode through an unchunked slice); with CVaR it depends on
+    before the loop, so each chunk differentiates its own weighted sum (`_weighted_by_chunk`;
+    the values of reverse mode through the whole loss); with CVaR it depends on
     every scenario's objective, so each scenario's gradient is kept (`_per_scenario`) and
     combined after the loop."""
     TRACES["loss"] += 1
