@@ -92,14 +92,20 @@ def vmap_sharded(fn: Callable, batch: Any, shards: int | None = None, chunk: int
 
     def local(b):
         n = batch_size(b)
-        if 0 < chunk < n:
-            if n % chunk:
-                raise ValueError(f"a device's slice of {n} is not a whole number of chunks of "
-                                 f"{chunk}: pad the batch to a multiple of shards * chunk")
-            return jax.lax.map(fn, b, batch_size=chunk)
-        return jax.vmap(fn)(b)
+        k = _chunk_length(n, chunk)
+        return jax.lax.map(fn, b, batch_size=k) if k < n else jax.vmap(fn)(b)
 
     return map_sharded(local, batch, shards)
+
+
+def _chunk_length(n: int, chunk: int) -> int:
+    """Scenarios per chunk of a device's slice of `n`: `chunk` when 0 < chunk < n, else the
+    whole slice; a slice that is not a whole number of chunks is refused."""
+    k = chunk if 0 < chunk < n else n
+    if n % k:
+        raise ValueError(f"a device's slice of {n} is not a whole number of chunks of {k}: "
+                         "pad the batch to a multiple of shards * chunk")
+    return k
 
 
 def map_sharded(local: Callable, batch: Any, shards: int) -> Any:
@@ -136,10 +142,7 @@ def map_reduce_sharded(fn: Callable, batch: Any, shards: int, chunk: int = 0) ->
 
     def local(b):
         n = batch_size(b)
-        k = chunk if 0 < chunk < n else n
-        if n % k:
-            raise ValueError(f"a device's slice of {n} is not a whole number of chunks of {k}: "
-                             "pad the batch to a multiple of shards * chunk")
+        k = _chunk_length(n, chunk)
         if k == n:
             per_item, summed = fn(b)
         else:
