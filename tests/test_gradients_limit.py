@@ -9,9 +9,11 @@ its convention for min/max/clip). The anti-windup gate w of the PI is a step fun
 u_raw (TVS_SPEC 6): the loop's cost jumps where it switches, and AD, differentiating the
 pieces, does not see the jump.
 
-Default tests: each clip on its own (cheap, small compiled functions). Slow: the closed-loop
-study (`experiments/gradient_limit_study.py`) on short saturated rollouts, AD vs central
-differences of the discrete map.
+Default tests: each clip on its own (cheap, small compiled functions), PER's yaw-table
+plateau (a kink in the table values), and the allocation under the clamp, whose derivative
+must not depend on rounding. Slow: the closed-loop study (`experiments/gradient_limit_study.py`)
+on short saturated rollouts, AD vs central differences of the discrete map, and the default
+job's at-the-limit turn at 3 s (forward vs reverse mode vs the difference).
 """
 
 from __future__ import annotations
@@ -22,10 +24,13 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
+from tvsjax import allocator as al
 from tvsjax import controller as ctl
 from tvsjax import dynamics as dyn
+from tvsjax.allocation.cases import C_T2F, ETA_M, P_BATT, P_REGEN, J, arms
 
 H = 1e-7
 
@@ -143,6 +148,79 @@ def test_plant_motor_clip_is_one_sided(x64):
     assert abs(fwd) < 1e-3 * bwd and bwd > 0
 
 
+def test_yaw_table_plateau_is_one_sided(x64):
+    """PER22's table repeats 1.34 rad/s at 0, 3 and 6 m/s. The monotone PCHIP (interpax) sets
+    a knot's slope to 0 where a neighbouring secant is 0, and to a harmonic mean where both
+    secants have one sign, so r_max(V) between 6 and 9 m/s is not differentiable in those
+    table values: the one-sided differences differ, and AD returns one of them per entry.
+    Once the plateau is broken (the tuner's first step does it) the derivative is the
+    ordinary one."""
+    base = ctl.ControllerParams.per22().yaw_rmax
+    assert float(base[0]) == float(base[1]) == float(base[2])  # the plateau
+    v = 7.5
+
+    def f(y):
+        return ctl.yaw_rate_limit(ctl.ControllerParams.per22(yaw_rmax=y), v)
+
+    g = jax.jit(jax.grad(f))
+    e2 = jnp.zeros(10).at[2].set(1.0)
+    fwd, bwd = _one_sided(lambda s: float(f(base + s * e2)), 0.0)
+    assert abs(fwd - bwd) > 0.1  # a kink, not rounding
+    ad = float(g(base)[2])
+    assert min(abs(ad - fwd), abs(ad - bwd)) < 1e-6
+    off = base.at[2].add(1e-3)
+    fwd, bwd = _one_sided(lambda s: float(f(off + s * e2)), 0.0)
+    assert fwd == pytest.approx(bwd, rel=1e-5)
+    assert float(g(off)[2]) == pytest.approx(0.5 * (fwd + bwd), rel=1e-5)
+
+
+def _clamped_allocation(x, nudge, end, power_row, dtype):
+    """The torques `controller.step` allocates while its anti-windup clamp holds u at a⁺
+    (`end` +1) or a⁻ (-1), as a function of x [-], which moves the motor bounds and the lateral
+    forces. a± is summed as controller.step sums it (TVS_SPEC 6), then moved by `nudge` ulp
+    without a derivative: all that rounding does to it. Wheel 0's slip limit is
+    T = max(40x, 0) = 0 at x = 0, a point box [-T, T] whose ends have different derivatives
+    (JAX's 0.5 at the tie), as on a front wheel at its friction limit."""
+    ax, ay = (jnp.asarray(a, dtype) for a in arms(np.float64(0.12), np.float64(0.11)))
+    c = jnp.asarray(C_T2F, dtype)
+    t0 = jnp.maximum(40.0 * x, 0.0)
+    lb = jnp.stack([-t0, -25.0 + 3.0 * x, -20.0 - 2.0 * x, -25.0 + 0.0 * x])
+    ub = jnp.stack([t0, 25.0 - 1.0 * x, 20.0 + 4.0 * x, 25.0 - 5.0 * x])
+    fy = jnp.asarray([900.0, 700.0, 1000.0, 800.0], dtype) * (1.0 + 0.1 * x)
+    coef = ax * c / J
+    pick = jnp.maximum if end > 0 else jnp.minimum
+    u = jnp.sum(pick(coef * lb, coef * ub)) + jnp.sum(ay * fy) / J
+    u = u + jax.lax.stop_gradient(nudge * jnp.abs(u) * jnp.finfo(dtype).eps)
+    prob = al.build_problem(
+        lb=lb, ub=ub, omega_m=jnp.asarray([160.0, 200.0, 180.0, 240.0], dtype), c_t2f=c,
+        arm_x=ax, arm_y=ay, fy=fy, J=J, u=u, d=jnp.asarray(0.6, dtype), p_batt=P_BATT,
+        p_regen=P_REGEN, eta_m=ETA_M, t_prev=jnp.zeros(4, dtype), power_row=power_row)
+    return al.solve(prob).torque
+
+
+@pytest.mark.parametrize(("power_row", "end", "dtype"), [
+    ("per22", 1, "float64"), ("per22", -1, "float64"), ("loss_aware", 1, "float64"),
+    ("loss_aware", -1, "float64"), ("loss_aware", -1, "float32")])
+def test_clamped_yaw_target_has_one_derivative_whatever_the_rounding(power_row, end, dtype):
+    """While the anti-windup clamp holds, u equals an end of the allocator's yaw range in exact
+    arithmetic, computed along another path: a tie that rounding decides by a few ulp. The
+    allocation's derivative must not depend on how it falls (it did: forward and reverse mode
+    of the same loop, compiled differently, disagreed by 2 % on the default job's 16 m/s
+    turn; `allocation.solver._levels`). Reference: the same function nudged 0 ulp."""
+    with jax.enable_x64(dtype == "float64"):
+        dt = jnp.dtype(dtype)
+        f = jax.jit(lambda x, n: jax.jvp(
+            lambda y: _clamped_allocation(y, n, end, power_row, dt), (x,), (jnp.ones((), dt),)))
+        x0 = jnp.zeros((), dt)
+        t_ref, d_ref = f(x0, jnp.zeros((), dt))
+        assert np.all(np.isfinite(np.asarray(d_ref)))
+        for n in (-3.0, -1.0, 1.0, 3.0):
+            t, d = f(x0, jnp.asarray(n, dt))
+            np.testing.assert_allclose(np.asarray(t), np.asarray(t_ref), atol=1e-4)
+            np.testing.assert_allclose(np.asarray(d), np.asarray(d_ref),
+                                       rtol=1e-9 if dtype == "float64" else 1e-5, atol=1e-9)
+
+
 # --- closed loop (slow) -----------------------------------------------------------------------
 
 
@@ -172,3 +250,49 @@ def test_closed_loop_ad_matches_switch_free_differences(x64):
         assert best < 1e-4, (r["case"], r["param"], r["ad"], r["central"])
         checked += 1
     assert checked >= 0.5 * len(s["rows"])
+
+
+@pytest.mark.slow  # 4 compilations of a 3 s float64 closed loop: ~80 s on 2 cores
+def test_at_the_limit_turn_has_one_exact_gradient(x64):
+    """The default job's 16 m/s turn at 3 s (anti-windup clamp held 1.35-2.75 s, a front
+    wheel at its friction limit, speed not held): forward mode, reverse mode with and without
+    the period checkpoint, and a central difference of the discrete map agree, with the exact
+    derivative (W differentiated), at θ = 0 along a random direction that leaves PER's yaw
+    table alone (its plateau is a kink, see above). Before the clamp's tie and stage A's free
+    multiplier were decided without rounding (`allocation.solver`), this failed (reverse mode
+    2 % off forward mode along the full direction). Measured: forward -0.3726961904, reverse
+    equal to 3e-12 (both), the difference 2e-9 off (h = 1e-5)."""
+    import dataclasses
+
+    from tvsjax import tune
+    from tvsjax.tuning import step as tstep
+
+    spec = tune.default_spec()
+    objective, _ = tstep._static(spec)
+    job = tune._config.build_job(spec.train)
+    i = job.names.index("constant_velocity_turn_0_speed16")
+    s = jax.tree.map(lambda a: a[i], job.scenarios)
+    theta = tune.init_theta(spec.names, s.controller)
+    rng = np.random.default_rng(0)
+    d = {k: jnp.asarray(rng.normal(size=np.shape(v))) for k, v in theta.items()}
+    d["yaw_rmax"] = jnp.zeros_like(d["yaw_rmax"])  # PER's plateau (see above): not along it
+    sharp = spec.tune["sharpness_start"]
+
+    def total(th, checkpoint=True):
+        cfg = dataclasses.replace(job.sim_config, duration=3.0, checkpoint=checkpoint)
+        return tstep._scenario_total(th, s, sharp, cfg, dict(objective))[0]
+
+    def along(g):
+        return sum(float(jnp.sum(g[k] * d[k])) for k in theta)
+
+    jvp = float(jax.jit(lambda th: jax.jvp(total, (th,), (d,))[1])(theta))
+    vjp = along(jax.jit(jax.grad(total))(theta))
+    vjp_plain = along(jax.jit(jax.grad(lambda th: total(th, False)))(theta))
+    f = jax.jit(total)
+    h = 1e-5
+    fd = float(f({k: theta[k] + h * d[k] for k in theta})
+               - f({k: theta[k] - h * d[k] for k in theta})) / (2 * h)
+    assert abs(jvp) > 0.1
+    assert vjp == pytest.approx(jvp, rel=1e-9)
+    assert vjp_plain == pytest.approx(jvp, rel=1e-9)
+    assert jvp == pytest.approx(fd, rel=1e-6)

@@ -27,6 +27,10 @@ possible given the levels above it, and the next level works on the set that is 
   `yaw_range`), and the target is clipped into it (`YAW_RELAXED` when it moves). This IS PER's
   secondary optimisation "minimise |A_eq·T − b_eq|" (section 7): its optimal value is the
   distance to the range, and its solutions are exactly the torques with `A_eq·T` = clipped target.
+  **Decision:** a target within 16 ulp of the row's magnitudes of a range end counts as at that
+  end (value and derivative: the end's face is fixed). The controller's anti-windup clamp sends
+  exactly a⁺ or a⁻ while it is active, computed along another arithmetic path, so without this
+  rounding chose the side, and with it the derivative (forward and reverse mode disagreed).
 * level 3, force: maximise the force with the yaw equality at the clipped target.
 
 **Regularisation** (issue 3, item 3). The LP optimum is a vertex that jumps, and often is not

@@ -311,7 +311,11 @@ class ControllerOutput(eqx.Module):
 def yaw_rate_limit(cp: ControllerParams, speed: ArrayLike) -> Array:
     r"""Friction-limited yaw rate r_max(V) [rad/s] (TVS_SPEC 6), by `cp.yaw_form`:
 
-    - `table` (PER22): PCHIP through (`yaw_v`, `yaw_rmax`), held constant outside the knots;
+    - `table` (PER22): PCHIP through (`yaw_v`, `yaw_rmax`), held constant outside the knots.
+      Where adjacent table values are equal (PER22: 1.34 rad/s at 0, 3 and 6 m/s; 0.85 at
+      25 and 31 m/s) the monotone limiter's slope has a kink in the values, so r_max is not
+      differentiable in them there: AD returns one one-sided derivative per entry
+      (tests/test_gradients_limit.py). The tuner's first step breaks such a plateau;
     - `friction` (PER's March 2022 form): $r_{max} = c\,\mu(V)\,g/V$ with μ(V) the PCHIP
       through (`yaw_mu_v`, `yaw_mu`) (held outside) and c = `yaw_c`; V floored at
       `FRICTION_V_MIN` (double-where safe at standstill). c·μ(V)·g is the lateral-acceleration
@@ -502,7 +506,9 @@ def step(
     w = [a⁻ < u_raw < a⁺] is a step function: where it switches, the next periods' integral,
     and so the closed-loop cost, JUMP; AD differentiates the smooth pieces and does not see the
     jump, so a finite difference whose ±h straddles a switch measures jump/2h instead
-    (experiments/gradient_limit_study.py).
+    (experiments/gradient_limit_study.py). While clamped, u = a± exactly, an end of the
+    allocator's yaw range summed along another path; the allocator treats a target within 16 ulp
+    of an end as at it (`tvsjax.allocator`), so the derivative does not depend on rounding.
     """
     if allocator_config is None:
         allocator_config = _alloc.AllocatorConfig()

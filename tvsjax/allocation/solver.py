@@ -47,6 +47,13 @@ def _rtol(dtype) -> float:
     return 16.0 * float(jnp.finfo(dtype).eps)
 
 
+def _yaw_tol(a, lb, ub, extra=0.0):
+    """Rounding tolerance of a yaw value a·t over the box (scaled units): 16 ulp of the row's
+    magnitudes 1 + Σ|a_i|·max(|lb_i|, |ub_i|) (+ `extra`), not differentiated."""
+    mag = 1.0 + extra + jnp.sum(jnp.abs(a) * jnp.maximum(jnp.abs(lb), jnp.abs(ub)))
+    return jax.lax.stop_gradient(_rtol(a.dtype) * mag)
+
+
 def _knapsack_max(a, p, lb, ub, plo, phi):
     """max a·t subject to lb ≤ t ≤ ub, plo ≤ p·t ≤ phi (assumed non-empty). Exact.
 
@@ -140,7 +147,15 @@ def _t_of(lam_y, lam_p, tref, c, a, p, eps, lb, ub):
 
 
 def _stage_a(tref, c, a, eps, lb, ub, b):
-    """Exact ν with μ = 0: a·t(ν) = b, t(ν) = clip(tref + (c + ν a)/ε). Piecewise linear."""
+    """Exact ν with μ = 0: a·t(ν) = b, t(ν) = clip(tref + (c + ν a)/ε). Piecewise linear.
+
+    Where a·t(ν) is flat (to rounding, `_yaw_tol`), every motor with a_i ≠ 0 is pinned (a point
+    box: level 2's face at a range end) and any ν solves it; ν = 0 is returned then. Otherwise
+    rounding chose ν, and with it on which side of a point box lb = ub the unclipped torque
+    falls, i.e. which bound's derivative the torque takes when the two bounds have different
+    derivatives (an orthant box's max(lb, 0), a degenerate slip limit ±0): forward and reverse
+    mode, compiled differently, took different sides.
+    """
     nz = a != 0
     sa = jnp.where(nz, a, 1.0)
     bps = jnp.concatenate([(eps * (lb - tref) - c) / sa, (eps * (ub - tref) - c) / sa])
@@ -165,7 +180,8 @@ def _stage_a(tref, c, a, eps, lb, ub, b):
     dphi = phi_hi - phi_lo
     ok = dphi > 0
     frac = jnp.where(ok, (b - phi_lo) / jnp.where(ok, dphi, 1.0), 0.0)
-    return nu_lo + jnp.clip(frac, 0.0, 1.0) * (nu_hi - nu_lo)
+    flat = jnp.max(phi) - jnp.min(phi) <= _yaw_tol(a, lb, ub)
+    return jnp.where(flat, 0.0, nu_lo + jnp.clip(frac, 0.0, 1.0) * (nu_hi - nu_lo))
 
 
 def _stage_b(tref, c, a, p, eps, lb, ub, b, pw, nu_a):
@@ -367,6 +383,7 @@ class _Scaled(eqx.Module):
     ya: Array  # yaw row scale, rad/s² per unit of scaled a·t
     pa: Array  # power row scale, W per unit of scaled p·t
     pn: Array | None = None  # loss-aware row: slopes for t < 0 (p holds those for t > 0)
+    bmag: Array | float = 0.0  # (|b_eq| + |yaw_offset|)/ya: the yaw target's rounding scale
 
 
 def _scale(prob: AllocationProblem, prev_mix) -> _Scaled:
@@ -385,6 +402,7 @@ def _scale(prob: AllocationProblem, prev_mix) -> _Scaled:
         a=prob.a_eq * (ts / ya), b=prob.b_eq / ya,
         p=prob.p_coef * (ts / pa), plo=prob.p_lo / pa, phi=prob.p_hi / pa,
         tref=prev_mix * prob.t_prev / ts, ya=ya, pa=pa, pn=pn,
+        bmag=jax.lax.stop_gradient((jnp.abs(prob.b_eq) + jnp.abs(prob.yaw_offset)) / ya),
     )
 
 
@@ -421,11 +439,19 @@ def _levels(s: _Scaled, relax_tol):
     else:
         amin, amax, (fix_lo, t_lo), (fix_hi, t_hi) = _yaw_range_kinked(
             s.a, p, s.pn, lb, ub, plo, phi)
-    b = jnp.clip(s.b, amin, amax)
-    yaw_relaxed = jnp.abs(b - s.b) > relax_tol
     # Level-2 face: yaw held at a_max (a_min) fixes the motors with non-zero reduced cost.
-    y_hi = jax.lax.stop_gradient(s.b >= amax)
-    y_lo = jax.lax.stop_gradient(s.b <= amin) & ~y_hi
+    # A target within `tie` of a range end counts as AT that end (value and derivative). While
+    # the controller's anti-windup clamp is active (TVS_SPEC 6) it sends u = a⁺ exactly, summed
+    # along another arithmetic path than amax: s.b = amax is then a structural tie that rounding
+    # would decide, and the two sides have different derivatives (the face fixed or not, clip's
+    # mean at an exact tie), so forward and reverse mode, compiled differently, took different
+    # sides. Measured on the default job (float32 and float64): such gaps are ≤ 4 ulp, the next
+    # gap ≥ 4.5e4 ulp; `tie` is 16 ulp of the row's magnitudes.
+    tie = _yaw_tol(s.a, lb, ub, s.bmag)
+    y_hi = jax.lax.stop_gradient(s.b >= amax - tie)
+    y_lo = jax.lax.stop_gradient(s.b <= amin + tie) & ~y_hi
+    b = jnp.where(y_hi, amax, jnp.where(y_lo, amin, s.b))
+    yaw_relaxed = jnp.abs(b - s.b) > relax_tol
     fh = y_hi & fix_hi
     fl = y_lo & fix_lo
     lb = jnp.where(fh, t_hi, jnp.where(fl, t_lo, lb))
