@@ -61,7 +61,9 @@ GRADIENTS = {
     "(`Ros2(frozen_jacobian=True)`, `dynamics.linearise`): no second-order AD through the "
     "tire's tangents; the loss is the same number, its gradient measured 0.2 % (2-norm) off the "
     "exact one on the scaling benchmark's turns and 1-4 % per component on the plant's "
-    "gradient test, in 0.5-0.7 of the exact gradient's time (docs/timings.md, session 10)",
+    "gradient test, in 0.5-0.7 of the exact gradient's time (docs/timings.md, session 10); at "
+    "the limit further off: 2.6 % (2-norm; i_gain 16 %) on the default job's two binding runs "
+    "at 3 s, twice the exact value on a 10 s path-following skidpad (session 17)",
     "exact": "the exact derivative of the discrete map that is run (W differentiated too)",
 }
 """`tune.gradient`: which derivative of the training loss the tuner descends."""
