@@ -174,13 +174,14 @@ def test_yaw_table_plateau_is_one_sided(x64):
     assert float(g(off)[2]) == pytest.approx(0.5 * (fwd + bwd), rel=1e-5)
 
 
-def _clamped_allocation(x, nudge, end, power_row, dtype):
+def _clamped_allocation(x, nudge, end, power_row, dtype, result=False):
     """The torques `controller.step` allocates while its anti-windup clamp holds u at a⁺
     (`end` +1) or a⁻ (-1), as a function of x [-], which moves the motor bounds and the lateral
     forces. a± is summed as controller.step sums it (TVS_SPEC 6), then moved by `nudge` ulp
     without a derivative: all that rounding does to it. Wheel 0's slip limit is
     T = max(40x, 0) = 0 at x = 0, a point box [-T, T] whose ends have different derivatives
-    (JAX's 0.5 at the tie), as on a front wheel at its friction limit."""
+    (JAX's 0.5 at the tie), as on a front wheel at its friction limit. `result`: the whole
+    `AllocationResult` instead of the torques."""
     ax, ay = (jnp.asarray(a, dtype) for a in arms(np.float64(0.12), np.float64(0.11)))
     c = jnp.asarray(C_T2F, dtype)
     t0 = jnp.maximum(40.0 * x, 0.0)
@@ -195,7 +196,8 @@ def _clamped_allocation(x, nudge, end, power_row, dtype):
         lb=lb, ub=ub, omega_m=jnp.asarray([160.0, 200.0, 180.0, 240.0], dtype), c_t2f=c,
         arm_x=ax, arm_y=ay, fy=fy, J=J, u=u, d=jnp.asarray(0.6, dtype), p_batt=P_BATT,
         p_regen=P_REGEN, eta_m=ETA_M, t_prev=jnp.zeros(4, dtype), power_row=power_row)
-    return al.solve(prob).torque
+    res = al.solve(prob)
+    return res if result else res.torque
 
 
 @pytest.mark.parametrize(("power_row", "end", "dtype"), [
@@ -219,6 +221,24 @@ def test_clamped_yaw_target_has_one_derivative_whatever_the_rounding(power_row, 
             np.testing.assert_allclose(np.asarray(t), np.asarray(t_ref), atol=1e-4)
             np.testing.assert_allclose(np.asarray(d), np.asarray(d_ref),
                                        rtol=1e-9 if dtype == "float64" else 1e-5, atol=1e-9)
+
+
+def test_target_inside_the_range_is_never_reported_relaxed():
+    """A target just inside a range end is snapped to it (above), by at most 16 ulp of the
+    row's magnitudes, which in float32 can exceed `AllocatorConfig.relax_tol` (1e-5 scaled):
+    YAW_RELAXED must still mean that the target lay OUTSIDE the range (tvsjax.allocator), so
+    no nudge inwards (1-200 ulp of u) may set it, and every nudge outwards beyond the tolerance
+    must."""
+    dt = jnp.dtype("float32")
+    relaxed = int(al.AllocStatus.YAW_RELAXED)
+
+    @jax.jit
+    def status(n):
+        return _clamped_allocation(jnp.zeros((), dt), n, 1, "per22", dt, result=True).status
+
+    inside = [int(status(jnp.asarray(-n, dt))) & relaxed for n in range(1, 201)]
+    assert not any(inside)
+    assert int(status(jnp.asarray(2000.0, dt))) & relaxed  # outside by ~1e-4 scaled
 
 
 # --- closed loop (slow) -----------------------------------------------------------------------

@@ -151,10 +151,11 @@ def _stage_a(tref, c, a, eps, lb, ub, b):
 
     Where a·t(ν) is flat (to rounding, `_yaw_tol`), every motor with a_i ≠ 0 is pinned (a point
     box: level 2's face at a range end) and any ν solves it; ν = 0 is returned then. Otherwise
-    rounding chose ν, and with it on which side of a point box lb = ub the unclipped torque
-    falls, i.e. which bound's derivative the torque takes when the two bounds have different
-    derivatives (an orthant box's max(lb, 0), a degenerate slip limit ±0): forward and reverse
-    mode, compiled differently, took different sides.
+    rounding chose ν (the programs of forward and reverse mode returned ν of opposite signs),
+    and with it the side of a point box on which the unclipped torque falls, which can decide
+    the bound whose derivative the torque takes where the two bounds' derivatives differ (an
+    orthant box's max(lb, 0), a degenerate slip limit ±0). Observed: reverse mode without the
+    period checkpoint 3 % off forward mode on the default job's 16 m/s turn until this.
     """
     nz = a != 0
     sa = jnp.where(nz, a, 1.0)
@@ -451,7 +452,9 @@ def _levels(s: _Scaled, relax_tol):
     y_hi = jax.lax.stop_gradient(s.b >= amax - tie)
     y_lo = jax.lax.stop_gradient(s.b <= amin + tie) & ~y_hi
     b = jnp.where(y_hi, amax, jnp.where(y_lo, amin, s.b))
-    yaw_relaxed = jnp.abs(b - s.b) > relax_tol
+    # relaxed: the target lay OUTSIDE the range by more than relax_tol (a target snapped to an
+    # end from inside, by at most `tie`, which may exceed relax_tol in float32, is not)
+    yaw_relaxed = jnp.abs(jnp.clip(s.b, amin, amax) - s.b) > relax_tol
     fh = y_hi & fix_hi
     fl = y_lo & fix_lo
     lb = jnp.where(fh, t_hi, jnp.where(fl, t_lo, lb))
