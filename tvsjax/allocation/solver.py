@@ -441,13 +441,10 @@ def _levels(s: _Scaled, relax_tol):
         amin, amax, (fix_lo, t_lo), (fix_hi, t_hi) = _yaw_range_kinked(
             s.a, p, s.pn, lb, ub, plo, phi)
     # Level-2 face: yaw held at a_max (a_min) fixes the motors with non-zero reduced cost.
-    # A target within `tie` of a range end counts as AT that end (value and derivative). While
-    # the controller's anti-windup clamp is active (TVS_SPEC 6) it sends u = a⁺ exactly, summed
-    # along another arithmetic path than amax: s.b = amax is then a structural tie that rounding
-    # would decide, and the two sides have different derivatives (the face fixed or not, clip's
-    # mean at an exact tie), so forward and reverse mode, compiled differently, took different
-    # sides. Measured on the default job (float32 and float64): such gaps are ≤ 4 ulp, the next
-    # gap ≥ 4.5e4 ulp; `tie` is 16 ulp of the row's magnitudes.
+    # A target within `tie` (16 ulp of the row's magnitudes) of a range end is AT that end, in
+    # value and derivative: the anti-windup clamp (TVS_SPEC 6) sends u = a± exactly, summed along
+    # another path than amax, so rounding decided the side, and with it the derivative, differently
+    # in forward and reverse mode. Default job: such gaps ≤ 4 ulp, the next ≥ 4.5e4 ulp.
     tie = _yaw_tol(s.a, lb, ub, s.bmag)
     y_hi = jax.lax.stop_gradient(s.b >= amax - tie)
     y_lo = jax.lax.stop_gradient(s.b <= amin + tie) & ~y_hi
