@@ -227,8 +227,8 @@ def test_target_inside_the_range_is_never_reported_relaxed():
     """A target just inside a range end is snapped to it (above), by at most 16 ulp of the
     row's magnitudes, which in float32 can exceed `AllocatorConfig.relax_tol` (1e-5 scaled):
     YAW_RELAXED must still mean that the target lay OUTSIDE the range (tvsjax.allocator), so
-    no nudge inwards (1-200 ulp of u) may set it, and every nudge outwards beyond the tolerance
-    must."""
+    no nudge inwards (1-200 ulp of u) may set it, and a nudge well outwards (2000 ulp, ~1e-4
+    scaled) must."""
     dt = jnp.dtype("float32")
     relaxed = int(al.AllocStatus.YAW_RELAXED)
 
