@@ -5,8 +5,9 @@ command runs the tuner), the default job's loss on `bench_closed_loop.scenario_b
 
 - the loss alone (`tvsjax.tuning.step._loss`: forward closed loop, objective, aggregate),
 - its value and gradient with respect to θ as the tuner computes it
-  (`tvsjax.tuning.step._loss_and_grad`: each scenario's gradient inside its chunk, combined
-  through the aggregate) or, with `--whole-minibatch`, as JAX's reverse mode gives it through
+  (`tvsjax.tuning.step._loss_and_grad`: each chunk's gradient of its weighted sum computed
+  inside the chunk, per scenario with CVaR, combined through the aggregate) or, with
+  `--whole-minibatch`, as JAX's reverse mode gives it through
   the whole minibatch (`jax.value_and_grad` of the loss, the tuner's method before session 16),
 
 alternated `--repeats` times after a first call of each (medians), and reports the ratio, the

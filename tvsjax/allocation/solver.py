@@ -383,8 +383,8 @@ class _Scaled(eqx.Module):
     tref: Array
     ya: Array  # yaw row scale, rad/s² per unit of scaled a·t
     pa: Array  # power row scale, W per unit of scaled p·t
+    bmag: Array  # (|b_eq| + |yaw_offset|)/ya: the yaw target's rounding scale
     pn: Array | None = None  # loss-aware row: slopes for t < 0 (p holds those for t > 0)
-    bmag: Array | float = 0.0  # (|b_eq| + |yaw_offset|)/ya: the yaw target's rounding scale
 
 
 def _scale(prob: AllocationProblem, prev_mix) -> _Scaled:
