@@ -10,14 +10,15 @@ Reports, on the default JAX device:
 - the tuner's loss-and-gradient step (`tvsjax.tune.make_loss`, reverse mode through the
   checkpointed loop) at `--tune-batch` x `--tune-duration` (default 4096 x 10 s): compile+first
   call, step time, and the forward simulation of the same batch for the gradient/forward ratio
-  (`--save-substeps`: with `SimConfig.save_substeps`, faster for more memory; one setting per
+  (`--[no-]save-substeps`: `SimConfig.save_substeps`, faster for more memory; default
+  automatic, off on GPUs, which run a device's slice as one vmap; one setting per
   process, so that the peak memory below is that setting's);
 - peak device memory (`Device.memory_stats()["peak_bytes_in_use"]` where the backend reports
   it; on CPU the process's peak RSS instead) and the device description.
 
     python experiments/bench_gpu.py [--out runs/bench_gpu] [--batches 10000 100000 1000000]
         [--duration 1.0] [--chunk 262144] [--tune-batch 4096] [--tune-duration 10]
-        [--save-substeps] [--smoke]
+        [--[no-]save-substeps] [--smoke]
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ def bench_batches(batches, duration, chunk, repeats):
     return rows
 
 
-def bench_tuning(batch, duration, repeats, save_substeps=False):
+def bench_tuning(batch, duration, repeats, save_substeps=None):
     bench = _bench_module()
     sc = bench.scenario_batch(batch, duration)
     cfg = sim.SimConfig(duration=duration, save_substeps=save_substeps)
@@ -134,7 +135,7 @@ def bench_tuning(batch, duration, repeats, save_substeps=False):
     row = {
         "batch": batch,
         "duration_s": duration,
-        "save_substeps": save_substeps,
+        "save_substeps": sim.stores_substeps(cfg),
         "compile_and_first_s": first,
         "step_s": grad_s,
         "forward_s": fwd_s,
@@ -158,8 +159,9 @@ def main(argv=None):
     ap.add_argument("--tune-batch", type=int, default=4096)
     ap.add_argument("--tune-duration", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--save-substeps", action="store_true",
-                    help="tuning step with SimConfig.save_substeps (faster, more memory)")
+    ap.add_argument("--save-substeps", action=argparse.BooleanOptionalAction, default=None,
+                    help="tuning step with SimConfig.save_substeps (faster, more memory; "
+                    "default: automatic, off on GPUs)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes (the test suite runs this)")
     args = ap.parse_args(argv)
     if args.smoke:  # bench_closed_loop.py --smoke's shapes (its compiled loop is reused), chunked

@@ -15,7 +15,7 @@ gradient's first call (trace + compile + run) and the process's peak RSS. Run on
 process, so that the peak RSS is that setting's:
 
     python experiments/gradient_ratio.py [--batch 1024] [--duration 10] [--repeats 3]
-        [--save-substeps] [--whole-minibatch] [--out runs/gradient_ratio.json]
+        [--[no-]save-substeps] [--whole-minibatch] [--out runs/gradient_ratio.json]
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def _bench_module():
     return mod
 
 
-def measure(batch, duration, repeats, save_substeps=False, whole_minibatch=False):
+def measure(batch, duration, repeats, save_substeps=None, whole_minibatch=False):
     import equinox as eqx
 
     from tvsjax import simulate as sim
@@ -76,7 +76,7 @@ def measure(batch, duration, repeats, save_substeps=False, whole_minibatch=False
     (loss, _), g = gradient(*args)
     f, gr = statistics.median(fwd), statistics.median(grad)
     return {
-        "batch": batch, "duration_s": duration, "save_substeps": save_substeps,
+        "batch": batch, "duration_s": duration, "save_substeps": sim.stores_substeps(cfg),
         "whole_minibatch": whole_minibatch, "devices": jax.local_device_count(),
         "loss": float(loss), "loss_alone_s": f, "value_and_gradient_s": gr, "ratio": gr / f,
         "first_call_loss_s": first_forward, "first_call_gradient_s": first_gradient,
@@ -91,8 +91,9 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--save-substeps", action="store_true",
-                    help="SimConfig.save_substeps: store the plant's substeps in reverse mode")
+    ap.add_argument("--save-substeps", action=argparse.BooleanOptionalAction, default=None,
+                    help="SimConfig.save_substeps: store the plant's substeps in reverse mode "
+                    "(default: automatic, on with CPU devices' chunks)")
     ap.add_argument("--whole-minibatch", action="store_true",
                     help="JAX's reverse mode through the whole minibatch (before session 16)")
     ap.add_argument("--out", default="runs/gradient_ratio.json")

@@ -16,7 +16,7 @@ The ratio column is (forward + reverse) / forward: what the gradient of that sta
 units of the stage. The machine is shared and noisy: compare only numbers from one run.
 
     python experiments/profile_gradient.py [--batch 1024] [--duration 1.0] [--repeats 5]
-        [--out runs/profile_gradient] [--smoke] [--stages-only] [--save-substeps]
+        [--out runs/profile_gradient] [--smoke] [--stages-only] [--[no-]save-substeps]
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def _pair(prof, name, f, args, batch, repeats, n_diff, carried, scale=1.0):
 
 
 def profile(batch: int, duration: float, repeats: int, loss: bool = True,
-            save_substeps: bool = False):
+            save_substeps: bool | None = None):
     prof = _load_profiler()
     bench = prof._load("bench_closed_loop")
     sc = bench.scenario_batch(batch, duration)
@@ -170,7 +170,7 @@ def profile(batch: int, duration: float, repeats: int, loss: bool = True,
         loops[gradient] = {"forward_s": t_f, "gradient_s": t_g, "ratio": t_g / t_f,
                            "gradient_first_call_s": compile_grad}
     return {"batch": batch, "duration_s": duration, "n_substeps": n_sub,
-            "save_substeps": save_substeps, "stages": rows,
+            "save_substeps": sim.stores_substeps(cfg), "stages": rows,
             "tuning_loss": loops, "backend": jax.default_backend()}
 
 
@@ -197,9 +197,10 @@ def main(argv=None):
     ap.add_argument("--smoke", action="store_true", help="tiny sizes")
     ap.add_argument("--stages-only", action="store_true",
                     help="skip the tuning loss (its two gradient programs take minutes to compile)")
-    ap.add_argument("--save-substeps", action="store_true",
+    ap.add_argument("--save-substeps", action=argparse.BooleanOptionalAction, default=None,
                     help="the tuning loss with SimConfig.save_substeps (the plant's substeps "
-                    "stored, not recomputed, in the period's recomputation)")
+                    "stored, not recomputed, in the period's recomputation; default: "
+                    "automatic, on with CPU devices' chunks)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.batch, args.duration, args.repeats = 2, 0.3, 1

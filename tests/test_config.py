@@ -77,10 +77,15 @@ def test_round_trip_dump_load(tmp_path):
     assert dumped.startswith("# a header\n# second line\n")
     assert cfg.simulation.device_chunk == 64 and C.build_job(cfg).sim_config.chunk == 64
     assert C.build_job(cfg).sim_config.save_substeps is True
-    assert C.build_job(C.default_config()).sim_config.save_substeps is False  # SimConfig's default
+    assert C.build_job(C.default_config()).sim_config.save_substeps is None  # automatic
     # the default is left out of resolved documents, so tune-job hashes of run directories
-    # written before the key existed still match (tvsjax.tuning.spec.TuneSpec.hash)
+    # written before the key existed still match (tvsjax.tuning.spec.TuneSpec.hash); an
+    # explicit false (the setting before it was automatic) is written out
     assert "save_substeps" not in C.to_document(C.default_config())["simulation"]
+    off = _parse("[simulation]\nsave_substeps = false\n" + STEP)
+    assert C.build_job(off).sim_config.save_substeps is False
+    assert C.to_document(off)["simulation"]["save_substeps"] is False
+    assert C.parse_config(tomllib.loads(C.dump_config(off))) == off
     path = tmp_path / "resolved.toml"
     path.write_text(dumped)
     back = C.load_config(path)

@@ -207,13 +207,21 @@ def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
 
     assert chains(True) == 2
     assert chains(False) == 3
+    # automatic (the default): stored wherever batches run in chunks, which bound the memory
+    # (`simulate.stores_substeps`): CPU devices unless the chunking is switched off
+    chunked = jax.local_devices()[0].platform == "cpu"
+    assert chains(None) == (2 if chunked else 3)
+    assert sim.stores_substeps(sim.SimConfig()) is chunked
+    assert sim.stores_substeps(sim.SimConfig(chunk=0)) is False
+    assert sim.stores_substeps(sim.SimConfig(chunk=64)) is True
+    assert sim.stores_substeps(sim.SimConfig(chunk=64, save_substeps=False)) is False
 
 
 @pytest.mark.slow
 def test_save_substeps_gives_the_same_gradient(x64):
     """The stored substeps are the values the recomputation would produce: forward values are
     identical and float64 gradients agree to rounding (the derivative itself is checked
-    against finite differences with the default, save_substeps=False, above)."""
+    against finite differences above with the default, which stores them on CPU devices)."""
     m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
     sc = sim.Scenario.default(m)
     th = jnp.asarray([float(params.get(sc, n)) for n in NAMES])

@@ -13,7 +13,8 @@ Reverse-mode memory: each controller period is wrapped in `jax.checkpoint`, so t
 pass stores only the loop carry per period (tens of floats per scenario) and recomputes the
 period, instead of storing every intermediate of every substep; inside it, `dynamics.step`
 rematerialises each plant substep in turn (its module docstring, "Derivatives"). With
-`SimConfig.save_substeps` (off by default) the period checkpoint also stores what
+`SimConfig.save_substeps` (automatic by default: on wherever a device's batch runs in
+chunks, as on CPU devices, `stores_substeps`) the period checkpoint also stores what
 `dynamics.step` names `SUBSTEP_CARRY`: each substep's state and loads and the step's result,
 ~300 floats per scenario and period, so the recomputed period runs the controller but not the
 plant, and a gradient evaluates the plant twice instead of three times. Measured
@@ -22,8 +23,12 @@ devices, one process each, two pairs): 19.5 → 16.5 s and 22.1 → 19.6 s (4.9�
 → 4.6× the loss alone), peak RSS 1.42–1.45 → 2.16–2.17 GiB with reverse mode through the whole
 minibatch. The tuner now differentiates chunk by chunk (`tvsjax.tuning.step`, session 16), so
 only one chunk's stored substeps are live at a time: 1.35 → 1.50 GiB there, the gradient 4.4×
-the loss alone with the option and 4.9× without (3.8–4.4× and 4.7–5.4× over five runs). Off
-by default (no gain on the default job's small minibatch, session 15).
+the loss alone with the option and 4.9× without (3.8–4.4× and 4.7–5.4× over five runs;
+session 18, the two alternated in one process: 20.1 against 23.4 s). So it is on where the
+chunk bounds what it stores (~100 MB per device at chunks of 128 × 10 s) and off where a
+device runs its whole slice as one vmap (GPUs by default), whose stored substeps would grow
+with the batch (~1.2 kB per scenario and period). On the default job's small minibatch it
+makes no difference either way (session 15).
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
@@ -122,8 +127,9 @@ class SimConfig(eqx.Module):
     - `save_substeps`: with `checkpoint`, reverse mode also stores each plant substep's state
       and loads (~1.2 kB per scenario and period in float32) so that recomputing a period
       skips the plant: a faster gradient for more memory (module docstring, Reverse-mode
-      memory; a job file's `simulation.save_substeps`). Off by default; no effect on forward
-      values.
+      memory; a job file's `simulation.save_substeps`). None (default) = automatic:
+      `stores_substeps`, on wherever the batch runs in chunks (`chunk`), which bound that
+      memory. No effect on forward values.
     - `record_allocation`: also return every controller step's allocation problem
       (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
@@ -145,7 +151,7 @@ class SimConfig(eqx.Module):
     noise: tuple[float, float, float, float] = eqx.field(static=True, default=(0.0, 0.0, 0.0, 0.0))
     decimate: int = eqx.field(static=True, default=1)
     checkpoint: bool = eqx.field(static=True, default=True)
-    save_substeps: bool = eqx.field(static=True, default=False)
+    save_substeps: bool | None = eqx.field(static=True, default=None)
     record_allocation: bool = eqx.field(static=True, default=False)
     allocator: AllocatorConfig = AllocatorConfig()
     chunk: int | None = eqx.field(static=True, default=None)
@@ -380,7 +386,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
         )
         return new, (rec, cout.problem if config.record_allocation else None)
 
-    policy = SAVE_SUBSTEPS if config.save_substeps else None  # None: save nothing
+    policy = SAVE_SUBSTEPS if stores_substeps(config) else None  # None: save nothing
     body = jax.checkpoint(period_step, policy=policy) if config.checkpoint else period_step
     final, (trace, problems) = jax.lax.scan(body, carry0, jnp.arange(n_steps))
     window = jnp.minimum(man.duration, n_steps * period)
@@ -424,16 +430,33 @@ alternated in one process): batch 4096 81 k car-steps/s unchunked, 86 k / 124 k 
 chunks of 256 / 128 / 64; batch 1024 94 k unchunked, 130 k with chunks of 128."""
 
 
+def _chunk_limit(config: SimConfig) -> int:
+    """The configured chunk size (`SimConfig.chunk`; None: `CPU_CHUNK` on CPU devices, 0
+    otherwise; the exact allocator's path only when given)."""
+    limit = config.chunk
+    if limit is None:
+        cpu = jax.local_devices()[0].platform == "cpu"
+        limit = CPU_CHUNK if cpu and config.allocation != Allocation.EXACT else 0
+    return limit
+
+
+def stores_substeps(config: SimConfig) -> bool:
+    """Whether reverse mode stores the plant's substeps (`SimConfig.save_substeps`; module
+    docstring, Reverse-mode memory): the setting when given, else (None, automatic) True
+    wherever batches run in chunks (`chunk_size`'s limit > 0: CPU devices by default), whose
+    size bounds the stored memory, and False where a device runs its slice as one vmap."""
+    if config.save_substeps is not None:
+        return config.save_substeps
+    return _chunk_limit(config) > 0
+
+
 def chunk_size(n: int, config: SimConfig, shards: int = 1) -> int:
     """Scenarios per chunk (0: no chunking) for a batch of `n` split over `shards` devices: the
     slice of ceil(n/shards) is cut into the fewest equal chunks of at most the configured
     size (`SimConfig.chunk`; None: `CPU_CHUNK` on CPU devices, 0 otherwise), so padding the
     batch to a multiple of shards × chunk adds at most one scenario per chunk. The exact
     allocator's path (host callbacks) is chunked only when `chunk` is given."""
-    limit = config.chunk
-    if limit is None:
-        cpu = jax.local_devices()[0].platform == "cpu"
-        limit = CPU_CHUNK if cpu and config.allocation != Allocation.EXACT else 0
+    limit = _chunk_limit(config)
     per = -(-n // max(shards, 1))
     if not 0 < limit < per:
         return 0

@@ -18,7 +18,8 @@ noise = [0.0, 0.0, 0.0, 0.0]    # sensor noise std: speed [m/s], yaw rate [rad/s
 x64 = false                 # run in float64
 device_chunk = 128          # scenarios vectorised together on a device (SimConfig.chunk; 0 =
                             # the whole slice; default 128 on CPU devices, the slice on GPUs)
-save_substeps = false       # true: gradients store each plant substep (faster, more memory)
+save_substeps = true        # gradients store each plant substep (faster, more memory;
+                            # default: on where batches run in chunks, as on CPU devices)
 
 [car]                       # tvsjax.dynamics.PlantParams by parameter name (tvsjax.params)
 mass = 296.0

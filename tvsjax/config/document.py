@@ -56,8 +56,9 @@ x64 = false                    # float64 (slower)
 # device_chunk = 128           # scenarios vectorised together on a device: a larger slice
                                #   runs as a loop over chunks inside the compiled call; 0 = the
                                #   whole slice; default 128 on CPU devices, the slice on GPUs
-save_substeps = false          # gradients: true stores each plant substep per period (5-20 %
-                               #   faster at large batches, more memory; no effect on values)
+# save_substeps = true         # gradients store each plant substep per period (5-20 % faster
+                               #   at large batches, more memory; no effect on values);
+                               #   default: on where batches run in chunks (CPU), else off
 
 [car]           # plant overrides by name (tvsjax.dynamics.PlantParams), for example:
 # mass = 296.0                 # [kg] including the driver
@@ -129,8 +130,8 @@ def to_document(cfg: Config) -> dict[str, Any]:
     sim["noise"] = list(sim["noise"])
     if sim["device_chunk"] is None:  # automatic (TOML has no null)
         del sim["device_chunk"]
-    if not sim["save_substeps"]:  # the default: resolved documents (and job hashes) as before
-        del sim["save_substeps"]
+    if sim["save_substeps"] is None:  # automatic, the default: documents (and job hashes) as
+        del sim["save_substeps"]      # before the key existed
     doc: dict[str, Any] = {
         "simulation": sim,
         "car": dict(cfg.car),

@@ -72,7 +72,7 @@ class Simulation:
     noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     x64: bool = False
     device_chunk: int | None = None  # SimConfig.chunk; None: automatic
-    save_substeps: bool = False  # SimConfig.save_substeps: faster gradients, more memory
+    save_substeps: bool | None = None  # SimConfig.save_substeps; None: automatic
 
 
 @dataclasses.dataclass(frozen=True)
