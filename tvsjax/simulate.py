@@ -24,10 +24,11 @@ devices, one process each, two pairs): 19.5 → 16.5 s and 22.1 → 19.6 s (4.9�
 minibatch. The tuner now differentiates chunk by chunk (`tvsjax.tuning.step`, session 16), so
 only one chunk's stored substeps are live at a time: 1.35 → 1.50 GiB there, the gradient 4.4×
 the loss alone with the option and 4.9× without (3.8–4.4× and 4.7–5.4× over five runs;
-session 18, the two alternated in one process: 20.1 against 23.4 s). So it is on where the
-chunk bounds what it stores (~100 MB per device at chunks of 128 × 10 s) and off where a
-device runs its whole slice as one vmap (GPUs by default), whose stored substeps would grow
-with the batch (~1.2 kB per scenario and period). On the default job's small minibatch it
+session 18, the two alternated in one process: 20.1 against 23.4 s). So it is on where
+batches run in chunks (the tuner's gradient, taken chunk by chunk, then stores ~100 MB per
+device at chunks of 128 × 10 s) and off where a device runs its whole slice as one vmap
+(GPUs by default), whose stored substeps would grow with the batch (~1.2 kB per scenario and
+period). On the default job's small minibatch it
 makes no difference either way (session 15).
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
@@ -128,8 +129,10 @@ class SimConfig(eqx.Module):
       and loads (~1.2 kB per scenario and period in float32) so that recomputing a period
       skips the plant: a faster gradient for more memory (module docstring, Reverse-mode
       memory; a job file's `simulation.save_substeps`). None (default) = automatic:
-      `stores_substeps`, on wherever the batch runs in chunks (`chunk`), which bound that
-      memory. No effect on forward values.
+      `stores_substeps`, on wherever the batch runs in chunks (`chunk`). The tuner
+      differentiates chunk by chunk, so only one chunk's are stored at a time; `jax.grad`
+      through a whole chunked `simulate_batch` stores every chunk's (pass False there to keep
+      only the per-period carries). No effect on forward values.
     - `record_allocation`: also return every controller step's allocation problem
       (`SimResult.problems`, for allocator parity checks on closed-loop data).
     - `allocator`: the differentiable allocator's settings (its weights are array leaves).
@@ -444,7 +447,8 @@ def stores_substeps(config: SimConfig) -> bool:
     """Whether reverse mode stores the plant's substeps (`SimConfig.save_substeps`; module
     docstring, Reverse-mode memory): the setting when given, else (None, automatic) True
     wherever batches run in chunks (`chunk_size`'s limit > 0: CPU devices by default), whose
-    size bounds the stored memory, and False where a device runs its slice as one vmap."""
+    size bounds the stored memory where the gradient is taken chunk by chunk (the tuner), and
+    False where a device runs its slice as one vmap."""
     if config.save_substeps is not None:
         return config.save_substeps
     return _chunk_limit(config) > 0
