@@ -11,8 +11,8 @@ Reports, on the default JAX device:
   checkpointed loop) at `--tune-batch` x `--tune-duration` (default 4096 x 10 s): compile+first
   call, step time, and the forward simulation of the same batch for the gradient/forward ratio
   (`--[no-]save-substeps`: `SimConfig.save_substeps`, faster for more memory; default
-  automatic, off on GPUs, which run a device's slice as one vmap; one setting per
-  process, so that the peak memory below is that setting's);
+  automatic: on with CPU devices' chunks, off on GPUs, which run a device's slice as one vmap;
+  one setting per process, so that the peak memory below is that setting's);
 - peak device memory (`Device.memory_stats()["peak_bytes_in_use"]` where the backend reports
   it; on CPU the process's peak RSS instead) and the device description.
 
@@ -161,7 +161,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--save-substeps", action=argparse.BooleanOptionalAction, default=None,
                     help="tuning step with SimConfig.save_substeps (faster, more memory; "
-                    "default: automatic, off on GPUs)")
+                    "default: automatic, on with CPU devices' chunks, off on GPUs)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes (the test suite runs this)")
     args = ap.parse_args(argv)
     if args.smoke:  # bench_closed_loop.py --smoke's shapes (its compiled loop is reused), chunked
