@@ -13,6 +13,9 @@ file and joins every executed thunk to its instruction in the compiled HLO text 
   rematerialised forward inside the reverse loop, `rematted_computation`), `backward:
   transpose` (the transposed operations) and `other` (outside the loops, or not matched);
 - by op path (the JAX call path after the outer loops, to `--depth` components);
+- by source line (the innermost `tvsjax` frame outside `_numerics.py` of the thunk's
+  instruction, from the stack-frame tables of the HLO text, `hlo_stacks`; a fusion counts at
+  its root instruction's line);
 - by thunk (the largest single operations, with call counts).
 
 Shares are of the summed leaf thunks (loops and calls contain their bodies' events and are
@@ -109,6 +112,63 @@ def hlo_metadata(hlo_text: str) -> dict[str, tuple[str, str]]:
     return out
 
 
+_TABLE = re.compile(r"^(\d+) (?:\"(.*)\"|\{(.*)\})$")
+_FIELDS = re.compile(r"(\w+)=(\d+)")
+_FRAME = re.compile(r"stack_frame_id=(\d+)")
+
+
+def hlo_stacks(hlo_text: str) -> dict[str, list[tuple[str, str, int]]]:
+    """instruction name -> its Python call stack, innermost first, as (file, function, line),
+    from the stack-frame tables XLA prints at the top of the HLO text (FileNames,
+    FunctionNames, FileLocations, StackFrames). A frame's printed `parent_frame_id` is its
+    parent's id + 1 (0: none), checked in tests/test_experiments.py. Instructions without a
+    frame are left out; a fusion carries its root instruction's frame."""
+    tables: dict[str, dict[int, object]] = {}
+    section = None
+    for line in hlo_text.splitlines():
+        s = line.strip()
+        if s in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            section = tables.setdefault(s, {})
+            continue
+        m = _TABLE.match(s) if section is not None else None
+        if not m:
+            section = None if s else section
+            if s.startswith(("%", "ENTRY", "ROOT")):
+                break  # the tables come before the computations
+            continue
+        section[int(m.group(1))] = m.group(2) if m.group(2) is not None else dict(
+            (k, int(v)) for k, v in _FIELDS.findall(m.group(3)))
+    files, funcs = tables.get("FileNames", {}), tables.get("FunctionNames", {})
+    locs, frames = tables.get("FileLocations", {}), tables.get("StackFrames", {})
+
+    def stack(fid):
+        out = []
+        while fid in frames and len(out) < 256:
+            loc = locs[frames[fid]["file_location_id"]]
+            out.append((files[loc["file_name_id"]], funcs[loc["function_name_id"]], loc["line"]))
+            fid = frames[fid]["parent_frame_id"] - 1
+        return out
+
+    result = {}
+    for line in hlo_text.splitlines():
+        m, f = _INSTR.match(line), _FRAME.search(line)
+        if m and f:
+            result[m.group(1)] = stack(int(f.group(1)))
+    return result
+
+
+def source_of(stack: list[tuple[str, str, int]], package: str = "tvsjax") -> str:
+    """"file:line (function)" of the innermost frame in `package`, outside its `_numerics.py`
+    (whose safe helpers would otherwise take every division), relative to the package; "?"
+    without one."""
+    for file, func, line in stack:
+        parts = pathlib.PurePath(file).parts
+        if package in parts and not file.endswith("_numerics.py"):
+            rel = "/".join(parts[len(parts) - parts[::-1].index(package):])
+            return f"{rel}:{line} ({func})"
+    return "?"
+
+
 def phase(op_name: str) -> str:
     if "rematted_computation" in op_name:
         return "backward: recompute"
@@ -196,6 +256,7 @@ def main(argv=None) -> int:
         total, count = event_totals(files[0])
 
     meta = hlo_metadata(hlo)
+    stacks = hlo_stacks(hlo)
     # leaf thunks only: a loop's or call's event contains the events of its body
     containers = ("while", "conditional", "call", "ThunkExecutor", "$")
     thunks = {k: v for k, v in total.items() if k in meta and not k.startswith(containers)}
@@ -203,11 +264,12 @@ def main(argv=None) -> int:
         containers))
     executed = total.get("ThunkExecutor::Execute (wait for completion)", 0) / 1e12
     whole = sum(thunks.values()) + unmatched
-    by_phase, by_path = collections.Counter(), collections.Counter()
+    by_phase, by_path, by_source = (collections.Counter() for _ in range(3))
     for name, ps in thunks.items():
         op = meta[name][1]
         by_phase[phase(op)] += ps
         by_path[(phase(op), op_path(op, args.depth))] += ps
+        by_source[(phase(op), source_of(stacks.get(name, [])))] += ps
     by_phase["other"] += unmatched
 
     def pct(ps):
@@ -223,12 +285,16 @@ def main(argv=None) -> int:
     print(f"\nby op path (depth {args.depth}):")
     for (ph, path), v in by_path.most_common(args.top):
         print(f"  {pct(v):6.2f} %  {ph:22s} {path}")
+    print("\nby source line (a fusion counts at its root instruction's line):")
+    for (ph, src), v in by_source.most_common(args.top):
+        print(f"  {pct(v):6.2f} %  {ph:22s} {src}")
     print("\nlargest thunks:")
     rows = sorted(thunks.items(), key=lambda kv: -kv[1])[: args.top]
     for name, ps in rows:
         shape, op = meta[name]
         print(f"  {pct(ps):6.2f} %  {count[name]:7d} x {ps / count[name] / 1e6:8.2f} us  "
-              f"{name} {shape}  [{phase(op)}] {op_path(op, args.depth)}")
+              f"{name} {shape}  [{phase(op)}] {op_path(op, args.depth)}  "
+              f"{source_of(stacks.get(name, []))}")
     out = pathlib.Path(args.out)
     write_json(out / "summary.json", {
         "batch": args.batch, "duration_s": args.duration, "devices": 1,
@@ -238,8 +304,11 @@ def main(argv=None) -> int:
         "by_phase_percent": {k: pct(v) for k, v in by_phase.items()},
         "by_op_path_percent": [{"phase": ph, "path": path, "percent": pct(v)}
                                for (ph, path), v in by_path.most_common(200)],
+        "by_source_percent": [{"phase": ph, "source": src, "percent": pct(v)}
+                              for (ph, src), v in by_source.most_common(200)],
         "thunks": [{"name": n, "shape": meta[n][0], "op_name": meta[n][1], "calls": count[n],
-                    "percent": pct(ps)} for n, ps in rows],
+                    "source": source_of(stacks.get(n, [])), "percent": pct(ps)}
+                   for n, ps in rows],
     })
     print(f"\nwrote {out / 'summary.json'}")
     return 0

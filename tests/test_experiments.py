@@ -53,3 +53,35 @@ def test_track_lap_smoke(tmp_path, capsys):
     assert {r["variant"] for r in s["rows"]} == {"no_tv", "per22", "tvsjax"}
     for r in s["rows"]:  # a quarter lap at 11 m/s: about 70 m / 11 m/s
         assert 4.0 < r["path_time"] < 10.0 and np.isfinite(r["energy"])
+
+
+def _inner(x):
+    return x / (1.0 + x * x)  # the division's line
+
+
+def _outer(x):
+    return _inner(x) * 3.0  # the call's line
+
+
+def test_profile_xla_ops_reads_each_instructions_python_stack():
+    """`experiments/profile_xla_ops.py` attributes thunks to source lines from the stack-frame
+    tables of the compiled HLO text: here the division of `_inner` must come out innermost
+    first as `_inner`'s line, then the line of `_outer` that calls it (this checks how the
+    tables' parent ids are read), and `source_of` names the innermost frame in a package."""
+    import inspect
+
+    import jax
+    import jax.numpy as jnp
+
+    mod = _load("profile_xla_ops")
+    hlo = jax.jit(_outer).lower(jnp.ones(8)).compile().as_text()
+    stacks, meta = mod.hlo_stacks(hlo), mod.hlo_metadata(hlo)
+    divide = [n for n in stacks if meta[n][1].endswith("/div")]
+    assert divide, hlo
+    line_div = inspect.getsourcelines(_inner)[1] + 1
+    line_call = inspect.getsourcelines(_outer)[1] + 1
+    here = Path(__file__).name
+    frames = [(Path(f).name, fn, ln) for f, fn, ln in stacks[divide[0]]]
+    assert frames[:2] == [(here, "_inner", line_div), (here, "_outer", line_call)]
+    assert mod.source_of(stacks[divide[0]], package="tests") == f"{here}:{line_div} (_inner)"
+    assert mod.source_of(stacks[divide[0]], package="no_such_package") == "?"
