@@ -28,8 +28,7 @@ session 18, the two alternated in one process: 20.1 against 23.4 s). So it is on
 batches run in chunks (the tuner's gradient, taken chunk by chunk, then stores ~100 MB per
 device at chunks of 128 × 10 s) and off where a device runs its whole slice as one vmap
 (GPUs by default), whose stored substeps would grow with the batch (~1.2 kB per scenario and
-period). On the default job's small minibatch it
-makes no difference either way (session 15).
+period). On the default job's small minibatch it makes no difference either way (session 15).
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
