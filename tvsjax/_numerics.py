@@ -3,13 +3,52 @@
 Each function is finite, with finite gradients, at the points where the naive formula is
 0/0 or has an infinite derivative (zero speed, zero load, zero slip). They use the
 "double-where" pattern: the unsafe operation only ever sees a safe argument, so its derivative
-in the branch that is *not* selected cannot poison the gradient with NaN. `sum4` is here for
-speed, not safety (its docstring).
+in the branch that is *not* selected cannot poison the gradient with NaN. `sum4` and the
+trigonometry below are here for speed, not safety (their docstrings).
+
+**Trigonometry** (`sincos`, `tan`, `sin_within_half_pi`, `atan2`, `arctan`): float32 by
+polynomials that XLA's CPU backend vectorises, the library's functions in other dtypes. *Why by
+hand:* XLA's CPU backend evaluates `sin`, `cos`, `tan` and `atan2` (`jnp.arctan` lowers to
+`atan2`) by scalar calls into the C library, one element at a time, while it evaluates `exp`,
+`log` and `tanh` with its own vectorised polynomials. Measured on the 2-core development VM
+(AVX2), float32, a 16 384-element array in a `fori_loop` (docs/timings.md, session 21): `exp`
+0.50, `tanh` 0.55, `log` 0.71 ns an element; `sin` 3.3, `cos` 3.1, `atan` 10.8, `atan2` 23.1 ns.
+The closed loop evaluated ~60 sines and cosines per car in each plant substep (the tire's η(k),
+the pose update) and ~100 more, with 10 arctangents and 12 tangents, in each controller period
+(wheel angles, slip kinematics, moment arms, the driver, the controller's tire estimates), so
+the library calls were about a tenth of the forward loop's time. No JAX library offers
+vectorised float32 trigonometry, so these are written here: a few multiply-adds, which XLA fuses
+and vectorises with their neighbours.
+
+*Method* (the float32 routines of Cephes, S. L. Moshier, `sinf.c`, `cosf.c`, `atanf.c`):
+- `sincos`: reduction to r = x − q·π/2, q = round(2x/π), with π/2 split in three parts
+  (Cody–Waite: q·P1 and q·P2 are exact for |q| < 2¹⁶), then Cephes' minimax polynomials for
+  sin and cos on |r| ≤ π/4, swapped and signed by q mod 4. Largest error against float64
+  `numpy.sin`/`cos`, 2²⁰ uniform points each on |x| < π/2, 10, 200, 10⁴, 10⁵: 8.4e-8 to
+  9.3e-8 (float32's spacing at 1 is 1.2e-7; XLA's `sin` 3.2e-8). sin(−0) gives +0.
+  `tests/test_numerics.py` checks ≤ 1.5e-7 on |x| ≤ 10⁴ rad (1 600 turns of yaw). `tan` is
+  sin/cos (for the tire's slip angles, |α| < π/2). `sin_within_half_pi` skips the reduction
+  (one polynomial, for arguments bounded by construction).
+- `atan2`: t = min(|x|,|y|)/max(|x|,|y|) ∈ [0, 1], reduced once more to |t'| ≤ tan(π/8) by
+  t' = (t − 1)/(t + 1) (+π/4) where t > tan(π/8), Cephes' atanf polynomial, then the octant and
+  quadrant by comparisons and sign bits (atan2(±0, +0) = ±0, atan2(±0, −0) = ±π, as IEEE and
+  `jnp.arctan2`). Largest error against float64 `numpy.arctan2`, 2²⁰ points in [−10, 10]²:
+  2.7e-7 (XLA's 2.5e-7), 2.2e-7 relative. For finite arguments (x = y = ±inf gives NaN).
+
+*Derivatives* are the exact ones of sin, cos and atan2 evaluated with these functions
+(`jax.custom_jvp`, so higher orders are exact too), not the derivatives of the polynomials.
+atan2's tangent at x = y = 0, where it is undefined (`jnp.arctan2` gives NaN), is 0.
+
+*Other dtypes:* float64 (and every dtype but float32) uses `jnp.sin`, `jnp.cos`, `jnp.tan`
+and `jnp.arctan2` unchanged: float64 runs (parity with exact solvers, gradient checks) keep
+the library's accuracy; the choice is made from the dtype at trace time.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -64,3 +103,121 @@ def sum4(x: ArrayLike) -> Array:
     if x.shape[-1:] != (4,):
         raise ValueError(f"sum4 needs a trailing axis of length 4, got shape {x.shape}")
     return ((x[..., 0] + x[..., 1]) + x[..., 2]) + x[..., 3]
+
+# π/2 = P1 + P2 + P3 (Cephes' DP1..DP3 for π/4, doubled): P1 and P2 have few significant bits,
+# so q·P1 and q·P2 are exact for the quadrant counts q of |x| up to ~10⁵.
+_P1, _P2, _P3 = 1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8
+_SIN = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)  # sinf.c, |r| <= π/4
+_COS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)  # cosf.c
+_ATAN = (-3.33329491539e-1, 1.99777106478e-1, -1.38776856032e-1, 8.05374449538e-2)  # atanf.c
+_TAN_PI_8 = 0.4142135623730950
+# sin u = u + u·z·P(z), z = u², on |u| <= π/2 without reduction: P's coefficients fitted here
+# (Lawson's iteration for the least largest error, float64): 1.1e-7 in float32 on |u| <= π/2
+_SIN_HALF_PI = (-1.6666657097441290e-1, 8.3330172929933010e-3, -1.9806614692575693e-4,
+                2.6000530755675502e-6)
+
+
+def _float32(x) -> bool:
+    return jnp.result_type(x) == jnp.float32
+
+
+def _sincos32(x: Array) -> tuple[Array, Array]:
+    q = jnp.round(x * (2.0 / np.pi))
+    r = ((x - q * _P1) - q * _P2) - q * _P3
+    z = r * r
+    s = r + r * z * (_SIN[0] + z * (_SIN[1] + z * _SIN[2]))
+    c = 1.0 - 0.5 * z + z * z * (_COS[0] + z * (_COS[1] + z * _COS[2]))
+    n = q.astype(jnp.int32) & 3  # quadrant: sin x = (s, c, -s, -c)[n], cos x = (c, -s, -c, s)[n]
+    odd = (n & 1) == 1
+    sin = jnp.where(odd, c, s)
+    cos = jnp.where(odd, s, c)
+    return jnp.where(n >= 2, -sin, sin), jnp.where((n == 1) | (n == 2), -cos, cos)
+
+
+@jax.custom_jvp
+def _sincos_poly(x: Array) -> tuple[Array, Array]:
+    return _sincos32(x)
+
+
+@_sincos_poly.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = _sincos_poly(x)
+    return (s, c), (c * dx, -s * dx)
+
+
+def sincos(x: ArrayLike) -> tuple[Array, Array]:
+    """(sin x, cos x) of an angle `x` [rad], elementwise; float32 by polynomials (module
+    docstring: within 1.5e-7 of the exact values for |x| ≤ 10⁴), other dtypes by `jnp`."""
+    x = jnp.asarray(x)
+    if not _float32(x):
+        return jnp.sin(x), jnp.cos(x)
+    return _sincos_poly(x)
+
+
+def tan(x: ArrayLike) -> Array:
+    """tan x of an angle `x` [rad], elementwise: sin x / cos x from `sincos` in float32 (for
+    |x| < π/2, as the tire's slip angles), `jnp.tan` in other dtypes."""
+    x = jnp.asarray(x)
+    if not _float32(x):
+        return jnp.tan(x)
+    s, c = _sincos_poly(x)
+    return s / c
+
+
+def sin_within_half_pi(u: ArrayLike) -> Array:
+    """sin u for |u| <= π/2 [rad] (outside, not sin: no range reduction), elementwise; float32
+    by one polynomial (within 1.5e-7, `tests/test_numerics.py`), differentiated as written,
+    other dtypes by `jnp.sin`. For arguments that are bounded by construction, such as the
+    tire's k/4 ∈ [0, π/2] (`tire._eta_excess`): a third of `sincos`'s operations, which matters
+    where XLA copies the value into each of the fused loops that use it."""
+    u = jnp.asarray(u)
+    if not _float32(u):
+        return jnp.sin(u)
+    z = u * u
+    c = _SIN_HALF_PI
+    return u + u * z * (c[0] + z * (c[1] + z * (c[2] + z * c[3])))
+
+
+def _atan2_32(y: Array, x: Array) -> Array:
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    t = lo / jnp.where(hi > 0, hi, 1.0)  # in [0, 1]; 0 at x = y = 0
+    big = t > _TAN_PI_8
+    u = jnp.where(big, (t - 1.0) / (t + 1.0), t)  # |u| <= tan(π/8)
+    z = u * u
+    a = u + u * z * (_ATAN[0] + z * (_ATAN[1] + z * (_ATAN[2] + z * _ATAN[3])))
+    a = jnp.where(big, a + np.pi / 4, a)  # atan(lo/hi) in [0, π/4]
+    a = jnp.where(ay > ax, np.pi / 2 - a, a)  # atan(|y|/|x|) in [0, π/2]
+    a = jnp.where(jnp.signbit(x), np.pi - a, a)
+    return jnp.where(jnp.signbit(y), -a, a)
+
+
+@jax.custom_jvp
+def _atan2_poly(y: Array, x: Array) -> Array:
+    return _atan2_32(y, x)
+
+
+@_atan2_poly.defjvp
+def _atan2_jvp(primals, tangents):
+    (y, x), (dy, dx) = primals, tangents
+    r2 = jnp.square(x) + jnp.square(y)
+    inv = jnp.where(r2 > 0, 1.0 / jnp.where(r2 > 0, r2, 1.0), 0.0)
+    return _atan2_poly(y, x), (x * dy - y * dx) * inv
+
+
+def atan2(y: ArrayLike, x: ArrayLike) -> Array:
+    """The angle of the point (x, y) [rad] in [−π, π], as `jnp.arctan2(y, x)` (broadcast
+    together); float32 by a polynomial (module docstring), other dtypes by `jnp.arctan2`.
+    Its tangent at x = y = 0 is 0 instead of NaN."""
+    y, x = jnp.asarray(y), jnp.asarray(x)
+    if not (_float32(x) and _float32(y)):
+        return jnp.arctan2(y, x)
+    y, x = jnp.broadcast_arrays(y, x)
+    return _atan2_poly(y, x)
+
+
+def arctan(x: ArrayLike) -> Array:
+    """arctan x [rad] in (−π/2, π/2): `atan2(x, 1)` (float32 by the polynomial)."""
+    x = jnp.asarray(x)
+    return atan2(x, jnp.ones_like(x))

@@ -167,7 +167,7 @@ from jax.typing import ArrayLike
 from tvsjax import surface as _surface
 from tvsjax import tire as _tire
 from tvsjax._errors import UserError
-from tvsjax._numerics import safe_sqrt, smooth_abs
+from tvsjax._numerics import atan2, safe_sqrt, sincos, smooth_abs
 from tvsjax._param import check_tree, param
 from tvsjax.integrators import (  # re-exported: PlantParams(integrator=Ros2(...))
     INTEGRATORS,
@@ -584,7 +584,8 @@ class WheelAngles(eqx.Module):
     computed once per controller period (`step`): the steer is held over the period, and XLA's
     CPU backend evaluates sin and cos by scalar library calls (~3.6 ns an element, ten times an
     exp) and recomputed them inside every fusion of every substep that used them (docs/
-    timings.md, session 9)."""
+    timings.md, session 9). They are `_numerics.sincos`'s polynomials now (session 21), still
+    computed once."""
 
     angle: Array
     cos: Array
@@ -593,7 +594,8 @@ class WheelAngles(eqx.Module):
     @classmethod
     def of(cls, angle: ArrayLike) -> WheelAngles:
         angle = jnp.asarray(angle)
-        return cls(angle=angle, cos=jnp.cos(angle), sin=jnp.sin(angle))
+        sin, cos = sincos(angle)
+        return cls(angle=angle, cos=cos, sin=sin)
 
 
 class _Wheel(eqx.Module):
@@ -625,7 +627,7 @@ def _contact4(params, steer: WheelAngles, vx4, vy4, r4, om):
 def _kinematics4(params, steer, vx4, vy4, r4, om):
     """Slip angle α = −arctan2(v_lat, |v_long|) [rad] and slip ratio of each wheel."""
     v_lat, den, slip = _contact4(params, steer, vx4, vy4, r4, om)
-    return -jnp.arctan2(v_lat, den), slip
+    return -atan2(v_lat, den), slip
 
 
 def _tan_slip4(params, steer, vx4, vy4, r4, om):
@@ -923,8 +925,8 @@ def pose_update(state: PlantState, y0: Array, y1: Array, h):
     """(x, y, ψ) after the substep: trapezoidal rule on the ground-frame velocities."""
     ra = 0.5 * (y0[2] + y1[2])
     psi1 = state.psi + h * ra
-    cp0, sp0 = jnp.cos(state.psi), jnp.sin(state.psi)
-    cp1, sp1 = jnp.cos(psi1), jnp.sin(psi1)
+    sp0, cp0 = sincos(state.psi)
+    sp1, cp1 = sincos(psi1)
     x1 = state.x + 0.5 * h * (y0[0] * cp0 - y0[1] * sp0 + y1[0] * cp1 - y1[1] * sp1)
     yy1 = state.y + 0.5 * h * (y0[0] * sp0 + y0[1] * cp0 + y1[0] * sp1 + y1[1] * cp1)
     return x1, yy1, psi1

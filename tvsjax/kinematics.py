@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from tvsjax._numerics import smooth_abs
+from tvsjax._numerics import atan2, sincos, smooth_abs
 
 V_REG = 0.5
 """Default speed [m/s] below which slip angle and slip ratio are regularised."""
@@ -122,10 +122,10 @@ def wheel_slip(
         v0: regularisation speed [m/s] (module docstring).
     """
     vix, viy = contact_velocities(geometry, vx, vy, yaw_rate)
-    c, s = jnp.cos(steer), jnp.sin(steer)
+    s, c = sincos(steer)
     v_long = vix * c + viy * s
     v_lat = -vix * s + viy * c
     den = smooth_abs(v_long, v0)
-    alpha = -jnp.arctan2(v_lat, den)
+    alpha = -atan2(v_lat, den)
     slip = (r_eff * jnp.asarray(omega) - v_long) / den
     return WheelSlip(v_long=v_long, v_lat=v_lat, alpha=alpha, slip=slip)

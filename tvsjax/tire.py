@@ -53,7 +53,7 @@ from jax.typing import ArrayLike
 
 from tvsjax._errors import UserError
 from tvsjax._io import write_json
-from tvsjax._numerics import expm1_over_x, safe_norm, safe_sqrt
+from tvsjax._numerics import expm1_over_x, safe_norm, safe_sqrt, sin_within_half_pi, tan
 
 FZ_FLOOR = 1.0
 """Normal load [N] below which the load fits are held and forces fade linearly to zero."""
@@ -329,7 +329,7 @@ def k_peak(params: TireParams) -> Array:
 
 def _eta_excess(eta0: Array, k: Array) -> Array:
     """$\\eta - \\eta_0 = (1-\\eta_0)\\,s(k)$ with $s = \\sin^2(k/4)$ for k <= 2π, else 1."""
-    s = jnp.where(k <= TWO_PI, jnp.square(jnp.sin(jnp.minimum(k, TWO_PI) / 4.0)), 1.0)
+    s = jnp.where(k <= TWO_PI, jnp.square(sin_within_half_pi(jnp.minimum(k, TWO_PI) / 4.0)), 1.0)
     return (1.0 - eta0) * s, s
 
 
@@ -395,7 +395,7 @@ def _normalise_fits(f: LoadFits, tan_a, slip) -> _Slip:
 
 
 def _normalise(params, fz, alpha, slip, mu_road) -> _Slip:
-    return _normalise_fits(load_fits(params, fz, mu_road), jnp.tan(alpha), slip)
+    return _normalise_fits(load_fits(params, fz, mu_road), tan(alpha), slip)
 
 
 def combined_slip(
@@ -409,7 +409,7 @@ def combined_slip(
 def forces_at(fits: LoadFits, alpha: ArrayLike, slip: ArrayLike) -> tuple[Array, Array]:
     """`tire_forces` at loads whose `LoadFits` are given (the same operations, so the same
     values): `(fx, fy)` [N] for slip angle `alpha` [rad] and slip ratio `slip` [-]."""
-    return forces_at_tan(fits, jnp.tan(jnp.asarray(alpha)), slip)
+    return forces_at_tan(fits, tan(alpha), slip)
 
 
 def forces_at_tan(fits: LoadFits, tan_alpha: ArrayLike, slip: ArrayLike) -> tuple[Array, Array]:

@@ -1,0 +1,125 @@
+"""`tvsjax._numerics`' float32 trigonometry (`sincos`, `tan`, `atan2`, `arctan`) against the
+exact functions: NumPy's float64 `sin`, `cos`, `tan`, `arctan2` of the same float32 inputs.
+
+The bounds are the module docstring's: within 1.5e-7 for sin and cos (float32's spacing at 1
+is 1.19e-7, so about one unit there), 3e-7 for atan2's angle in [−π, π] (the spacing at π is
+2.4e-7). Derivatives must be the exact ones (cos, −sin; (x·dy − y·dx)/(x² + y²)), and float64
+inputs must take the library's functions bit for bit.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tvsjax._numerics import arctan, atan2, sin_within_half_pi, sincos, tan
+
+F32_AT_1 = float(np.spacing(np.float32(1.0)))  # 1.19e-7
+
+
+def _angles(limit: float, n: int = 1 << 16) -> np.ndarray:
+    rng = np.random.default_rng(21)
+    x = rng.uniform(-limit, limit, n)
+    k = np.arange(-8, 9)  # the reduction's switching points: multiples of π/4, and their ulps
+    edges = np.concatenate([k * np.pi / 4, k * np.pi / 4 * (1 + 1e-7), k * np.pi / 4 * (1 - 1e-7)])
+    return np.concatenate([x, edges, [0.0, -0.0, 1e-30, -1e-30, limit, -limit]]).astype(np.float32)
+
+
+@pytest.mark.parametrize("limit", [np.pi / 2, 30.0, 1e4])
+def test_sincos_matches_float64_within_about_one_float32_unit(limit):
+    x = _angles(limit)
+    s, c = jax.jit(sincos)(jnp.asarray(x))
+    assert s.dtype == c.dtype == jnp.float32
+    x64 = x.astype(np.float64)
+    assert np.max(np.abs(np.asarray(s, np.float64) - np.sin(x64))) <= 1.5e-7
+    assert np.max(np.abs(np.asarray(c, np.float64) - np.cos(x64))) <= 1.5e-7
+    # exact at 0 (the sign of zero is not kept: sin(−0) gives +0)
+    s0, c0 = sincos(jnp.asarray([0.0, -0.0], jnp.float32))
+    assert np.asarray(c0).tolist() == [1.0, 1.0] and np.asarray(s0).tolist() == [0.0, 0.0]
+
+
+def test_sin_within_half_pi_matches_float64_on_its_interval():
+    u = np.concatenate([np.linspace(-np.pi / 2, np.pi / 2, 100001), [1e-30, np.pi / 2]])
+    u = u.astype(np.float32)
+    s = np.asarray(jax.jit(sin_within_half_pi)(jnp.asarray(u)), np.float64)
+    assert np.max(np.abs(s - np.sin(u.astype(np.float64)))) <= 1.5e-7
+    # its derivative is the polynomial's, within a few float32 units of cos
+    du = jax.vmap(jax.grad(sin_within_half_pi))(jnp.asarray(u))
+    assert np.max(np.abs(np.asarray(du, np.float64) - np.cos(u.astype(np.float64)))) <= 5e-7
+
+
+def test_tan_matches_float64_relatively_on_slip_angles():
+    x = np.linspace(-1.4, 1.4, 20001).astype(np.float32)
+    t = np.asarray(tan(jnp.asarray(x)), np.float64)
+    ref = np.tan(x.astype(np.float64))
+    rel = np.abs(t - ref) / np.maximum(np.abs(ref), 1e-30)
+    assert np.max(rel[x != 0]) <= 4 * F32_AT_1
+    assert np.all(t[x == 0] == 0.0)
+
+
+def test_atan2_matches_float64_in_every_quadrant_and_at_signed_zeros():
+    rng = np.random.default_rng(22)
+    y = rng.uniform(-10, 10, 1 << 16)
+    x = rng.uniform(-10, 10, 1 << 16)
+    y[:1000] *= 1e-5  # near the x axis
+    x[1000:2000] *= 1e-5  # near the y axis
+    axes = np.array([1.0, -1.0, 0.0, -0.0, 3.0, -3.0])
+    yy, xx = (a.ravel() for a in np.meshgrid(axes, axes))
+    y = np.concatenate([y, yy, [1e-30, 2.0, -2.0]]).astype(np.float32)
+    x = np.concatenate([x, xx, [5.0, 2.0, 2.0]]).astype(np.float32)
+    a = np.asarray(jax.jit(atan2)(jnp.asarray(y), jnp.asarray(x)), np.float64)
+    ref = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    assert np.max(np.abs(a - ref)) <= 3e-7
+    # IEEE's signed-zero cases, as jnp.arctan2: ±0 for x = +0, ±π for x = −0
+    a32 = np.asarray(atan2(jnp.asarray(yy, jnp.float32), jnp.asarray(xx, jnp.float32)))
+    lib = np.asarray(jnp.arctan2(jnp.asarray(yy, jnp.float32), jnp.asarray(xx, jnp.float32)))
+    np.testing.assert_array_equal(np.signbit(a32), np.signbit(lib))
+    assert np.max(np.abs(a32 - lib)) <= 3e-7
+    # broadcasting as jnp.arctan2: a scalar x against an array y
+    assert atan2(jnp.ones(3, jnp.float32), 2.0).shape == (3,)
+
+
+def test_arctan_matches_float64():
+    x = np.concatenate([np.linspace(-50, 50, 20001), [1e-30, -1e-30, 1e6]]).astype(np.float32)
+    a = np.asarray(arctan(jnp.asarray(x)), np.float64)
+    assert np.max(np.abs(a - np.arctan(x.astype(np.float64)))) <= 1.5 * F32_AT_1
+
+
+def test_derivatives_are_the_exact_ones_to_any_order():
+    x = jnp.asarray(np.linspace(-7.0, 7.0, 57), jnp.float32)
+    s, c = sincos(x)
+    ds = jax.vmap(jax.grad(lambda v: sincos(v)[0]))(x)
+    dc = jax.vmap(jax.grad(lambda v: sincos(v)[1]))(x)
+    np.testing.assert_array_equal(ds, c)  # cos x, by the same polynomials
+    np.testing.assert_array_equal(dc, -s)
+    d2 = jax.vmap(jax.grad(jax.grad(lambda v: sincos(v)[0])))(x)
+    np.testing.assert_array_equal(d2, -s)
+    x64 = np.asarray(x, np.float64)
+    dt = jax.vmap(jax.grad(tan))(jnp.asarray(np.linspace(-1.2, 1.2, 25), jnp.float32))
+    np.testing.assert_allclose(dt, 1.0 / np.cos(np.linspace(-1.2, 1.2, 25)) ** 2, rtol=5e-7)
+    assert np.max(np.abs(np.asarray(ds, np.float64) - np.cos(x64))) <= 1.5e-7
+    # atan2: (∂/∂y, ∂/∂x) = (x, −y)/(x² + y²); 0 at the origin, where it is undefined
+    y, xx = np.float32(0.3), np.float32(-1.7)
+    gy, gx = jax.grad(atan2, argnums=(0, 1))(y, xx)
+    r2 = float(y) ** 2 + float(xx) ** 2
+    np.testing.assert_allclose([gy, gx], [float(xx) / r2, -float(y) / r2], rtol=3e-7)
+    g0 = jax.grad(atan2, argnums=(0, 1))(np.float32(0.0), np.float32(0.0))
+    assert [float(g) for g in g0] == [0.0, 0.0]
+    hess = jax.hessian(atan2, argnums=(0, 1))(y, xx)
+    ref = jax.hessian(jnp.arctan2, argnums=(0, 1))(y, xx)
+    np.testing.assert_allclose(np.asarray(hess, np.float64), np.asarray(ref, np.float64),
+                               rtol=1e-6)
+
+
+def test_float64_takes_the_library_functions_bit_for_bit(x64):
+    x = jnp.asarray(np.linspace(-20.0, 20.0, 101))
+    assert x.dtype == jnp.float64
+    s, c = sincos(x)
+    np.testing.assert_array_equal(s, jnp.sin(x))
+    np.testing.assert_array_equal(c, jnp.cos(x))
+    np.testing.assert_array_equal(tan(x / 20), jnp.tan(x / 20))
+    np.testing.assert_array_equal(atan2(x, x[::-1]), jnp.arctan2(x, x[::-1]))
+    np.testing.assert_array_equal(arctan(x), jnp.arctan(x))
+    np.testing.assert_array_equal(sin_within_half_pi(x / 20), jnp.sin(x / 20))
