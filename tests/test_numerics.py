@@ -1,5 +1,6 @@
-"""`tvsjax._numerics`' float32 trigonometry (`sincos`, `tan`, `atan2`, `arctan`) against the
-exact functions: NumPy's float64 `sin`, `cos`, `tan`, `arctan2` of the same float32 inputs.
+"""`tvsjax._numerics`' float32 trigonometry (`sincos`, `tan`, `sin_within_half_pi`, `atan2`)
+against the exact functions: NumPy's float64 `sin`, `cos`, `tan`, `arctan2` of the same float32
+inputs.
 
 The bounds are the module docstring's: within 1.5e-7 for sin and cos (float32's spacing at 1
 is 1.19e-7, so about one unit there), 3e-7 for atan2's angle in [−π, π] (the spacing at π is
@@ -14,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tvsjax._numerics import arctan, atan2, sin_within_half_pi, sincos, tan
+from tvsjax._numerics import atan2, sin_within_half_pi, sincos, tan
 
 F32_AT_1 = float(np.spacing(np.float32(1.0)))  # 1.19e-7
 
@@ -81,12 +82,6 @@ def test_atan2_matches_float64_in_every_quadrant_and_at_signed_zeros():
     assert atan2(jnp.ones(3, jnp.float32), 2.0).shape == (3,)
 
 
-def test_arctan_matches_float64():
-    x = np.concatenate([np.linspace(-50, 50, 20001), [1e-30, -1e-30, 1e6]]).astype(np.float32)
-    a = np.asarray(arctan(jnp.asarray(x)), np.float64)
-    assert np.max(np.abs(a - np.arctan(x.astype(np.float64)))) <= 1.5 * F32_AT_1
-
-
 def test_derivatives_are_the_exact_ones_to_any_order():
     x = jnp.asarray(np.linspace(-7.0, 7.0, 57), jnp.float32)
     s, c = sincos(x)
@@ -121,5 +116,4 @@ def test_float64_takes_the_library_functions_bit_for_bit(x64):
     np.testing.assert_array_equal(c, jnp.cos(x))
     np.testing.assert_array_equal(tan(x / 20), jnp.tan(x / 20))
     np.testing.assert_array_equal(atan2(x, x[::-1]), jnp.arctan2(x, x[::-1]))
-    np.testing.assert_array_equal(arctan(x), jnp.arctan(x))
     np.testing.assert_array_equal(sin_within_half_pi(x / 20), jnp.sin(x / 20))

@@ -6,19 +6,23 @@ Each function is finite, with finite gradients, at the points where the naive fo
 in the branch that is *not* selected cannot poison the gradient with NaN. `sum4` and the
 trigonometry below are here for speed, not safety (their docstrings).
 
-**Trigonometry** (`sincos`, `tan`, `sin_within_half_pi`, `atan2`, `arctan`): float32 by
-polynomials that XLA's CPU backend vectorises, the library's functions in other dtypes. *Why by
-hand:* XLA's CPU backend evaluates `sin`, `cos`, `tan` and `atan2` (`jnp.arctan` lowers to
-`atan2`) by scalar calls into the C library, one element at a time, while it evaluates `exp`,
-`log` and `tanh` with its own vectorised polynomials. Measured on the 2-core development VM
-(AVX2), float32, a 16 384-element array in a `fori_loop` (docs/timings.md, session 21): `exp`
-0.50, `tanh` 0.55, `log` 0.71 ns an element; `sin` 3.3, `cos` 3.1, `atan` 10.8, `atan2` 23.1 ns.
-The closed loop evaluated ~60 sines and cosines per car in each plant substep (the tire's η(k),
-the pose update) and ~100 more, with 10 arctangents and 12 tangents, in each controller period
-(wheel angles, slip kinematics, moment arms, the driver, the controller's tire estimates), so
-the library calls were about a tenth of the forward loop's time. No JAX library offers
-vectorised float32 trigonometry, so these are written here: a few multiply-adds, which XLA fuses
-and vectorises with their neighbours.
+**Trigonometry** (`sincos`, `tan`, `sin_within_half_pi`, `atan2`): float32 by polynomials that
+XLA's CPU backend vectorises, the library's functions in other dtypes. *Why by hand:* XLA's CPU
+backend evaluates `sin`, `cos`, `tan` and `atan2` (`jnp.arctan` lowers to `atan2`) by scalar
+calls into the C library, one element at a time, while it evaluates `exp`, `log` and `tanh` with
+its own vectorised polynomials. Measured on the 2-core development VM (AVX2), float32, a
+16384-element array in a `fori_loop` (docs/timings.md, session 21): `exp` 0.50, `tanh` 0.55,
+`log` 0.71 ns an element; `sin` 3.3, `cos` 3.1, `atan` 10.8, `atan2` 23.1 ns. The closed loop
+evaluated ~60 sines and cosines per car in each plant substep (the tire's η(k), the pose update)
+and ~90 more, with 8 arctangents and 12 tangents, per car in each controller period (the wheel
+angles, the slip kinematics, the controller's tire estimates), each for four wheels: those now
+use these functions, a few multiply-adds that XLA fuses and vectorises with their neighbours
+(forward closed loop ~9 % faster, docs/timings.md, session 21). Where the loop takes one value
+per car and period (the driver's heading and path angle, the moment arms, the sideslip flag, the
+KPIs), `jnp` stays: XLA copies a polynomial into every fused loop that uses it, and there it
+added more compile time (the tuner step's XLA compile 10–17 % longer in three alternated pairs;
+none measurable without those sites) than it saved run time. No JAX library offers vectorised
+float32 trigonometry, hence these.
 
 *Method* (the float32 routines of Cephes, S. L. Moshier, `sinf.c`, `cosf.c`, `atanf.c`):
 - `sincos`: reduction to r = x − q·π/2, q = round(2x/π), with π/2 split in three parts
@@ -36,7 +40,8 @@ and vectorises with their neighbours.
   2.7e-7 (XLA's 2.5e-7), 2.2e-7 relative. For finite arguments (x = y = ±inf gives NaN).
 
 *Derivatives* are the exact ones of sin, cos and atan2 evaluated with these functions
-(`jax.custom_jvp`, so higher orders are exact too), not the derivatives of the polynomials.
+(`jax.custom_jvp`, so higher orders are exact too), not the derivatives of the polynomials;
+`sin_within_half_pi` is differentiated as written (within 5e-7 of cos).
 atan2's tangent at x = y = 0, where it is undefined (`jnp.arctan2` gives NaN), is 0.
 
 *Other dtypes:* float64 (and every dtype but float32) uses `jnp.sin`, `jnp.cos`, `jnp.tan`
@@ -215,9 +220,3 @@ def atan2(y: ArrayLike, x: ArrayLike) -> Array:
         return jnp.arctan2(y, x)
     y, x = jnp.broadcast_arrays(y, x)
     return _atan2_poly(y, x)
-
-
-def arctan(x: ArrayLike) -> Array:
-    """arctan x [rad] in (−π/2, π/2): `atan2(x, 1)` (float32 by the polynomial)."""
-    x = jnp.asarray(x)
-    return atan2(x, jnp.ones_like(x))

@@ -50,7 +50,7 @@ from jax.typing import ArrayLike
 from tvsjax import allocator as _alloc
 from tvsjax import steering as _steering
 from tvsjax import tire as _tire
-from tvsjax._numerics import safe_norm, sincos
+from tvsjax._numerics import safe_norm
 from tvsjax._param import param
 from tvsjax.allocation import slipmin as _sm
 from tvsjax.dynamics import motor_rpm_torque_limit
@@ -413,8 +413,8 @@ def moment_arms(cp: ControllerParams, theta_l: ArrayLike, theta_r: ArrayLike):
     M_z = Σ x_i·F_xi + Σ y_i·F_yi, positive for a right turn.
     """
     g = cp.geometry
-    sl, cl = sincos(theta_l)
-    sr, cr = sincos(theta_r)
+    cl, sl = jnp.cos(theta_l), jnp.sin(theta_l)
+    cr, sr = jnp.cos(theta_r), jnp.sin(theta_r)
     x = jnp.stack([g.sf * cl + g.lf * sl, -g.sf * cr + g.lf * sr, g.sr, -g.sr])
     y = jnp.stack([g.lf * cl - g.sf * sl, g.lf * cr + g.sf * sr, -g.lr, -g.lr])
     return x, y

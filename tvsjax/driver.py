@@ -36,7 +36,6 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from tvsjax import manoeuvres as _man
-from tvsjax._numerics import arctan, sincos
 from tvsjax._param import param
 from tvsjax.manoeuvres import Manoeuvre
 from tvsjax.steering import SteeringParams
@@ -99,12 +98,11 @@ def _pure_pursuit(dp: DriverParams, ds: DriverState, m: Manoeuvre, x, y, psi, sp
     px = jnp.interp(s_t, s, m.path_x)
     py = jnp.interp(s_t, s, m.path_y)
     dx, dy = px - x, py - y
-    sp, cp = sincos(psi)
-    bx = cp * dx + sp * dy
-    by = -sp * dx + cp * dy
+    bx = jnp.cos(psi) * dx + jnp.sin(psi) * dy
+    by = -jnp.sin(psi) * dx + jnp.cos(psi) * dy
     l2 = jnp.maximum(jnp.square(bx) + jnp.square(by), 1e-6)
     kappa = 2.0 * by / l2
-    road_wheel = arctan(dp.wheelbase * kappa)
+    road_wheel = jnp.arctan(dp.wheelbase * kappa)
     ratio = dp.steering.slope * 25.4 * dp.steering.coef[2]  # deg tire per deg wheel at 0
     return road_wheel / ratio, s_near
 

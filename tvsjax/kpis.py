@@ -49,7 +49,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-from tvsjax._numerics import atan2, safe_norm
+from tvsjax._numerics import safe_norm
 
 STEADY_WINDOW = 2.0
 LINEAR_AY = 4.0
@@ -224,7 +224,7 @@ def compute(tr: Trace, duration: Array, t_event: Array, wheelbase: Array) -> dic
     yaw_rms = jnp.sqrt(_mean(jnp.square(err), after) + 1e-12)
     ay_peak = jnp.max(jnp.abs(tr.ay) * in_run)
     ay_steady = _mean(tr.ay, steady)
-    beta = atan2(tr.vy, jnp.maximum(jnp.abs(tr.vx), 0.5))
+    beta = jnp.arctan2(tr.vy, jnp.maximum(jnp.abs(tr.vx), 0.5))
     beta_peak = jnp.max(jnp.abs(beta) * in_run)
 
     moving = (speed > 2.0).astype(t.dtype)

@@ -54,7 +54,7 @@ from tvsjax import dynamics as _dyn
 from tvsjax import kpis as _kpis
 from tvsjax import tire as _tire
 from tvsjax import validity as _validity
-from tvsjax._numerics import atan2, safe_norm
+from tvsjax._numerics import safe_norm
 from tvsjax.allocation.slipmin import SlipMinConfig
 from tvsjax.allocator import AllocationProblem, AllocatorConfig, AllocStatus
 from tvsjax.controller import Allocation, ControllerParams
@@ -270,7 +270,7 @@ def keep_finite(new: _dyn.PlantState, old: _dyn.PlantState):
 
 def status_flags(flags, alloc_status, ps_new: _dyn.PlantState, ok) -> Array:
     """`flags` with this period's `Status` bits added (stage 6)."""
-    beta = atan2(ps_new.vy, jnp.maximum(jnp.abs(ps_new.vx), 0.5))
+    beta = jnp.arctan2(ps_new.vy, jnp.maximum(jnp.abs(ps_new.vx), 0.5))
     spun = (jnp.abs(beta) > SPIN_BETA) | (jnp.abs(ps_new.r) > SPIN_YAW)
     st = alloc_status
     flags = flags | jnp.where(st != 0, int(Status.FALLBACK), 0)

@@ -54,7 +54,6 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from tvsjax._errors import UserError
-from tvsjax._numerics import sincos
 
 N_PATCHES = 4
 """Patch slots of every `Surface` (fixed, so that any two surfaces stack into one batch)."""
@@ -231,7 +230,7 @@ def wheel_ground_positions(geometry, x: ArrayLike, y: ArrayLike, psi: ArrayLike)
     """Ground-frame positions (X, Y) [m], each (4,), of the contact points of a car with CoG
     at (x, y) and heading ψ (> 0 clockwise; `kinematics.Geometry.positions` body offsets)."""
     px, py = geometry.positions()
-    s, c = sincos(psi)
+    c, s = jnp.cos(psi), jnp.sin(psi)
     return x + px * c - py * s, y + px * s + py * c
 
 

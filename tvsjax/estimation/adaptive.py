@@ -34,7 +34,7 @@ from tvsjax import controller as _ctl
 from tvsjax import driver as _drv
 from tvsjax import dynamics as _dyn
 from tvsjax import steering as _steering
-from tvsjax._numerics import atan2, safe_norm
+from tvsjax._numerics import safe_norm
 from tvsjax.estimation import friction as _fr
 from tvsjax.simulate import SPIN_BETA, SPIN_YAW, Scenario
 
@@ -118,7 +118,7 @@ def simulate(
         arm_x, _ = _ctl.moment_arms(cp0, theta_l, theta_r)
         mz = jnp.sum(arm_x * cp0.c_t2f * cout.torque) / cp0.mass
         es, eo = _fr.step(est_params, c.est, ps_new.ay, ps_new.r, ps_new.vx, delta, period, mz)
-        beta = atan2(ps_new.vy, jnp.maximum(jnp.abs(ps_new.vx), 0.5))
+        beta = jnp.arctan2(ps_new.vy, jnp.maximum(jnp.abs(ps_new.vx), 0.5))
         rec = dict(
             t=t + period, x=ps_new.x, y=ps_new.y, psi=ps_new.psi, vx=ps_new.vx, vy=ps_new.vy,
             r=ps_new.r, ay=ps_new.ay, beta=beta, r_ref=cout.r_ref, r_des=cout.r_des,
