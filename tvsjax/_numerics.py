@@ -116,8 +116,9 @@ _SIN = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)  # sinf.c, |r| <= �
 _COS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)  # cosf.c
 _ATAN = (-3.33329491539e-1, 1.99777106478e-1, -1.38776856032e-1, 8.05374449538e-2)  # atanf.c
 _TAN_PI_8 = 0.4142135623730950
-# sin u = u + u·z·P(z), z = u², on |u| <= π/2 without reduction: P's coefficients fitted here
-# (Lawson's iteration for the least largest error, float64): 1.1e-7 in float32 on |u| <= π/2
+# sin u = u + u·z·P(z), z = u², on |u| <= π/2 without reduction. P (cubic) fitted in float64 for
+# the least largest error of u + u·z·P(z) − sin u (Lawson's iteration, 4000 Chebyshev nodes on
+# [0, π/2]): 1.1e-7 in float32 on |u| <= π/2, the bound tests/test_numerics.py checks
 _SIN_HALF_PI = (-1.6666657097441290e-1, 8.3330172929933010e-3, -1.9806614692575693e-4,
                 2.6000530755675502e-6)
 
@@ -126,7 +127,8 @@ def _float32(x) -> bool:
     return jnp.result_type(x) == jnp.float32
 
 
-def _sincos32(x: Array) -> tuple[Array, Array]:
+@jax.custom_jvp
+def _sincos_poly(x: Array) -> tuple[Array, Array]:
     q = jnp.round(x * (2.0 / np.pi))
     r = ((x - q * _P1) - q * _P2) - q * _P3
     z = r * r
@@ -137,11 +139,6 @@ def _sincos32(x: Array) -> tuple[Array, Array]:
     sin = jnp.where(odd, c, s)
     cos = jnp.where(odd, s, c)
     return jnp.where(n >= 2, -sin, sin), jnp.where((n == 1) | (n == 2), -cos, cos)
-
-
-@jax.custom_jvp
-def _sincos_poly(x: Array) -> tuple[Array, Array]:
-    return _sincos32(x)
 
 
 @_sincos_poly.defjvp
@@ -184,7 +181,8 @@ def sin_within_half_pi(u: ArrayLike) -> Array:
     return u + u * z * (c[0] + z * (c[1] + z * (c[2] + z * c[3])))
 
 
-def _atan2_32(y: Array, x: Array) -> Array:
+@jax.custom_jvp
+def _atan2_poly(y: Array, x: Array) -> Array:
     ax, ay = jnp.abs(x), jnp.abs(y)
     hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
     t = lo / jnp.where(hi > 0, hi, 1.0)  # in [0, 1]; 0 at x = y = 0
@@ -196,11 +194,6 @@ def _atan2_32(y: Array, x: Array) -> Array:
     a = jnp.where(ay > ax, np.pi / 2 - a, a)  # atan(|y|/|x|) in [0, π/2]
     a = jnp.where(jnp.signbit(x), np.pi - a, a)
     return jnp.where(jnp.signbit(y), -a, a)
-
-
-@jax.custom_jvp
-def _atan2_poly(y: Array, x: Array) -> Array:
-    return _atan2_32(y, x)
 
 
 @_atan2_poly.defjvp
