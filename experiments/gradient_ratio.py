@@ -15,7 +15,13 @@ gradient's first call (trace + compile + run) and the process's peak RSS. Run on
 process, so that the peak RSS is that setting's:
 
     python experiments/gradient_ratio.py [--batch 1024] [--duration 10] [--repeats 3]
-        [--[no-]save-substeps] [--whole-minibatch] [--out runs/gradient_ratio.json]
+        [--[no-]save-substeps] [--whole-minibatch] [--surface-patches]
+        [--out runs/gradient_ratio.json]
+
+The simulation settings are the tuner's: `SimConfig.surface_patches` is False when no scenario
+uses a road patch (`simulate.patches_off_if_unused`, as `tvsjax.tuning.loop` decides; these
+scenarios use none); `--surface-patches` keeps the patch coverage in (the program before
+session 22).
 """
 
 from __future__ import annotations
@@ -44,7 +50,8 @@ def _bench_module():
     return mod
 
 
-def measure(batch, duration, repeats, save_substeps=None, whole_minibatch=False):
+def measure(batch, duration, repeats, save_substeps=None, whole_minibatch=False,
+            surface_patches=False):
     import equinox as eqx
 
     from tvsjax import simulate as sim
@@ -53,6 +60,8 @@ def measure(batch, duration, repeats, save_substeps=None, whole_minibatch=False)
 
     sc = _bench_module().scenario_batch(batch, duration)
     cfg = sim.SimConfig(duration=duration, save_substeps=save_substeps)
+    if not surface_patches:  # the tuner's choice (tvsjax.tuning.loop)
+        cfg = sim.patches_off_if_unused(cfg, sc)
     spec = tune.default_spec()
     objective, robust = S._static(spec)
     theta = tune.init_theta(spec.names, jax.tree.map(lambda a: a[0], sc.controller))
@@ -77,7 +86,8 @@ def measure(batch, duration, repeats, save_substeps=None, whole_minibatch=False)
     f, gr = statistics.median(fwd), statistics.median(grad)
     return {
         "batch": batch, "duration_s": duration, "save_substeps": sim.stores_substeps(cfg),
-        "whole_minibatch": whole_minibatch, "devices": jax.local_device_count(),
+        "whole_minibatch": whole_minibatch, "surface_patches": cfg.surface_patches,
+        "devices": jax.local_device_count(),
         "loss": float(loss), "loss_alone_s": f, "value_and_gradient_s": gr, "ratio": gr / f,
         "first_call_loss_s": first_forward, "first_call_gradient_s": first_gradient,
         "gradient_norm": float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree.leaves(g)))),
@@ -96,6 +106,9 @@ def main(argv=None):
                     "(default: automatic, on with CPU devices' chunks)")
     ap.add_argument("--whole-minibatch", action="store_true",
                     help="JAX's reverse mode through the whole minibatch (before session 16)")
+    ap.add_argument("--surface-patches", action="store_true",
+                    help="keep the road patches' coverage in the program (SimConfig."
+                    "surface_patches; default: off where no scenario uses a patch, as the tuner)")
     ap.add_argument("--out", default="runs/gradient_ratio.json")
     args = ap.parse_args(argv)
     apply_xla_cpu_defaults()
@@ -103,10 +116,11 @@ def main(argv=None):
     from tvsjax._io import write_json
 
     row = measure(args.batch, args.duration, args.repeats, args.save_substeps,
-                  args.whole_minibatch)
+                  args.whole_minibatch, args.surface_patches)
     write_json(pathlib.Path(args.out), row)
     print(f"{row['batch']} x {row['duration_s']} s on {row['devices']} devices "
-          f"(save_substeps={row['save_substeps']}, whole_minibatch={row['whole_minibatch']}): "
+          f"(save_substeps={row['save_substeps']}, whole_minibatch={row['whole_minibatch']}, "
+          f"surface_patches={row['surface_patches']}): "
           f"loss alone {row['loss_alone_s']:.3f} s, value and gradient "
           f"{row['value_and_gradient_s']:.3f} s, ratio {row['ratio']:.2f}x; first gradient "
           f"call {row['first_call_gradient_s']:.1f} s; peak RSS {row['peak_rss_GiB']:.2f} GiB; "

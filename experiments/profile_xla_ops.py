@@ -190,15 +190,16 @@ def op_path(op_name: str, depth: int) -> str:
 def tuner_call(batch: int, duration: float | None = None):
     """(arguments of `tvsjax.tuning.step._loss_and_grad_jit`, the job) for the default tuning
     job's loss and gradient on `batch` of its training scenarios (repeated in order), with every
-    simulated duration cut to `duration` [s] (None: the job's own). Raises `UserError` for a
-    duration that ends before a turn's events."""
+    simulated duration cut to `duration` [s] (None: the job's own), and the job's simulation
+    settings as the tuner uses them (`simulate.patches_off_if_unused` over its training and
+    held-out sets). Raises `UserError` for a duration that ends before a turn's events."""
     import tomllib
 
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from tvsjax import tune
+    from tvsjax import simulate, tune
     from tvsjax.tuning import step as S
 
     doc = tomllib.loads(tune.DEFAULT_TOML)
@@ -209,6 +210,10 @@ def tuner_call(batch: int, duration: float | None = None):
                 turn["duration"] = min(turn.get("duration", duration), duration)
     spec = tune.parse_spec(doc)
     job = tune._config.build_job(spec.train)
+    held = tune._config.build_job(spec.heldout)
+    # the tuner's settings (tvsjax.tuning.loop): no patch coverage where no scenario uses one
+    job = job._replace(sim_config=simulate.patches_off_if_unused(
+        job.sim_config, job.scenarios, held.scenarios))
     objective, robust = S._static(spec)
     theta = tune.init_theta(spec.names, jax.tree.map(lambda a: a[0], job.scenarios.controller))
     idx = np.arange(batch) % int(job.scenarios.seed.shape[0])

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import importlib.util
 import pathlib
 import re
@@ -128,8 +129,9 @@ def _build(program: str, batch: int):
     from tvsjax.tuning import step as S
 
     call, job = _sibling("profile_xla_ops").tuner_call(batch)
-    if program == "forward":
-        return jax.jit(lambda sc: simulate.simulate_batch(sc, job.sim_config)), (job.scenarios,)
+    if program == "forward":  # as `tvsjax simulate` runs it: the patch coverage kept
+        cfg = dataclasses.replace(job.sim_config, surface_patches=True)
+        return jax.jit(lambda sc: simulate.simulate_batch(sc, cfg)), (job.scenarios,)
     return S._loss_and_grad_jit, call
 
 

@@ -326,3 +326,24 @@ def test_chunked_batch_matches_one_vmap(batch64):
     assert np.array_equal(a.status, b.status)
     # the same float64 arithmetic in two compiled programs: equal to round-off
     np.testing.assert_allclose(b.kpis["yaw_rms"], a.kpis["yaw_rms"], rtol=1e-9)
+
+
+def test_surface_patches_off_is_chosen_only_without_patches_and_guarded():
+    """`patches_off_if_unused` switches the patch coverage off only when no scenario of any
+    given batch uses a patch slot; a scenario that uses one under `surface_patches=False` is
+    flagged INVALID_INPUT (NaN KPIs) rather than run without its patch, and its neighbour in
+    the batch is untouched."""
+    from tvsjax.surface import Surface
+
+    dry = sim.Scenario.default(man.step_steer(12.0, steer_deg=40.0, t_step=0.2, duration=1.0))
+    icy = eqx.tree_at(lambda s: s.plant.surface, dry, Surface.mu_step("dry", "ice", 5.0))
+    cfg = sim.SimConfig(duration=1.0, allocation=Allocation.EQUAL)
+    plain = sim.stack_scenarios([dry, dry])
+    assert sim.patches_off_if_unused(cfg, plain).surface_patches is False
+    assert sim.patches_off_if_unused(cfg, plain, icy) is cfg
+    assert sim.patches_off_if_unused(cfg, sim.stack_scenarios([dry, icy])) is cfg
+    off = sim.SimConfig(duration=1.0, allocation=Allocation.EQUAL, surface_patches=False)
+    res = _np(sim.simulate_batch(sim.stack_scenarios([dry, icy]), off))
+    invalid = int(sim.Status.INVALID_INPUT)
+    assert not res.status[0] & invalid and np.isfinite(res.kpis["ay_peak"][0])
+    assert res.status[1] & invalid and np.isnan(res.kpis["ay_peak"][1])

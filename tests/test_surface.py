@@ -172,3 +172,40 @@ def test_bad_surfaces():
         s = s.with_patch("ice", x_min=0.0)
     with pytest.raises(UserError, match="at most"):
         s.with_patch("ice", x_min=0.0)
+
+
+def test_patches_in_use_is_whether_some_slot_can_cover_a_point():
+    """`patches_in_use` is False exactly when every slot's coverage is 0 everywhere: a box
+    empty by more than the edge width. The closed form of the C¹ ramp (surface.py, `_ramp`):
+    coverage in x is ramp(x − x_min)·ramp(x_max − x), and ramp(u) > 0 only for u > −edge/2,
+    so both factors are > 0 somewhere iff x_min − x_max < edge."""
+    from tvsjax.surface import coverage, patches_in_use
+
+    for s in (Surface.uniform(), Surface.preset("ice"), Surface.split("wet", "dry")):
+        assert not bool(patches_in_use(s))
+    step = Surface.mu_step("dry", "ice", 10.0)
+    assert bool(patches_in_use(step))
+    stack = lambda *ss: jax.tree.map(lambda *x: jnp.stack(x), *ss)  # noqa: E731
+    assert not bool(patches_in_use(stack(Surface.uniform(), Surface.split("wet", "ice"))))
+    assert bool(patches_in_use(stack(Surface.uniform(), step)))
+    gx = jnp.linspace(0.5, 1.5, 2001)
+    for gap, in_use in ((0.05, True), (0.2, False)):  # x_min − x_max against edge 0.15
+        box = Surface.uniform().patch_box.at[0].set(jnp.array([1.0 + gap, 1.0, -1.0, 1.0]))
+        s = eqx.tree_at(lambda q: q.patch_box, Surface.uniform(), box)
+        assert bool(patches_in_use(s)) is in_use
+        assert bool(jnp.any(coverage(s, gx, jnp.zeros_like(gx))[0] > 0)) is in_use
+    nan_box = eqx.tree_at(lambda q: q.patch_box, step, step.patch_box.at[1, 0].set(jnp.nan))
+    assert bool(patches_in_use(nan_box))
+
+
+def test_plant_step_without_patches_is_bitwise_the_same():
+    """`dynamics.step(..., patches=False)` on a surface without patches (split-μ: per-wheel
+    base scales that differ from 1) gives every output bit for bit: the blend at coverage 0
+    returns the base scales exactly."""
+    p = _plant(Surface.split("wet", "packed_snow"))
+    st = dyn.PlantState.initial(12.0, params=p, vy0=0.3, r0=0.2)
+    inp = dyn.PlantInput(steer=0.4, torque=jnp.array([10.0, -5.0, 20.0, 3.0]))
+    a = jax.tree.leaves(jax.jit(dyn.step)(p, st, inp, 0.015))
+    b = jax.tree.leaves(jax.jit(lambda *x: dyn.step(*x, patches=False))(p, st, inp, 0.015))
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(np.asarray(x), np.asarray(y))

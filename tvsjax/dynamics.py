@@ -747,25 +747,37 @@ class SubstepLoads(eqx.Module):
     short polynomials) is cheap. The same operations on the same values: the results are bit
     for bit those of computing everything at the start of each substep (closed-loop KPIs at
     batch 1024 and 4096, session 10). The price: the loads after a step's last substep are
-    computed and dropped (one evaluation per step, ~1 % of the step's FLOPs)."""
+    computed and dropped (one evaluation per step, ~1 % of the step's FLOPs).
+
+    `coverage` is None where the caller knows that no patch slot is in use (`step(...,
+    patches=False)`): the road scales are then the surface's base values under every wheel,
+    bit for bit what the blend gives at coverage 0, and the pose no longer reaches the tire
+    through the surface, which reverse mode otherwise pays for (`step`)."""
 
     fz: Array
     c: Array
-    coverage: Array
+    coverage: Array | None
 
     def fits(self, params: PlantParams) -> _tire.LoadFits:
         """The tire's `LoadFits` at these loads on the road under the wheels."""
         p = params
-        mu, stiff = _surface.blend(p.surface, self.coverage)
+        if self.coverage is None:  # no patch in use: the base scales (`substep_loads`)
+            mu, stiff = p.surface.mu, p.surface.stiffness
+        else:
+            mu, stiff = _surface.blend(p.surface, self.coverage)
         return _tire.load_fits(p.tire, self.fz, p.mu_road * mu, stiff, self.c)
 
 
-def substep_loads(params: PlantParams, state: PlantState) -> SubstepLoads:
+def substep_loads(params: PlantParams, state: PlantState, patches: bool = True) -> SubstepLoads:
     """`SubstepLoads` of a substep that starts at `state` (module docstring, Loads; TVS_SPEC 4
-    for the fits, `tvsjax.surface` for the road)."""
+    for the fits, `tvsjax.surface` for the road). `patches` False: the surface's patch slots
+    are known to be unused (`surface.patches_in_use` False), so their coverage is not
+    computed (`SubstepLoads.coverage` None)."""
     p = params
     fz = wheel_loads(p, state.vx, state.ax, state.ay)
     c = _tire.cornering_stiffness(p.tire, fz)
+    if not patches:
+        return SubstepLoads(fz=fz, c=c, coverage=None)
     gx, gy = _surface.wheel_ground_positions(p.geometry, state.x, state.y, state.psi)
     return SubstepLoads(fz=fz, c=c, coverage=_surface.coverage(p.surface, gx, gy))
 
@@ -1017,7 +1029,8 @@ them are needed: a scan's carry chain runs whole if any value it produces is not
 
 
 def step(
-    params: PlantParams, state: PlantState, inputs: PlantInput, dt: ArrayLike
+    params: PlantParams, state: PlantState, inputs: PlantInput, dt: ArrayLike, *,
+    patches: bool = True,
 ) -> tuple[PlantState, PlantOutput]:
     """Advance one vehicle by `dt` [s] with the inputs held constant (zero-order hold).
 
@@ -1025,6 +1038,13 @@ def step(
     (module docstring: scheme and why). Pure; no Python control flow on traced values; safe under
     `jit`, `vmap` (over states, inputs and parameter leaves) and `grad`. The controller period
     is 15 ms (TVS_SPEC 1); the default 6 substeps then give h = 2.5 ms.
+
+    `patches` (static) False skips the road patches' coverage (`substep_loads`): only for a
+    surface whose patch slots are all unused (`surface.patches_in_use` False; forward values
+    are then bit for bit the same, derivatives equal to float rounding), else the patches are
+    ignored. Why: the coverage ties the tire to the pose, and its reverse-mode part cost ~16 %
+    of the default tuner's gradient (docs/timings.md, session 22;
+    `simulate.SimConfig.surface_patches`).
 
     Returns the new `PlantState` and a `PlantOutput` (end-of-step forces and kinematics,
     step-mean powers).
@@ -1036,9 +1056,9 @@ def step(
     def body(carry, _):  # the next substep's loads carried: computed once (`SubstepLoads`)
         st, loads = checkpoint_name(carry, SUBSTEP_CARRY)  # identity; for `simulate`'s policy
         new, extra = substep(p, st, inputs, steer, h, loads)
-        return (new, substep_loads(p, new)), extra
+        return (new, substep_loads(p, new, patches)), extra
 
-    init = (state, substep_loads(p, state))
+    init = (state, substep_loads(p, state, patches))
     # rematerialised in reverse mode (module docstring, "Derivatives"); no effect on forward
     (new, _), extras = jax.lax.scan(jax.checkpoint(body), init, None, length=p.n_substeps)
     last = jax.tree_util.tree_map(lambda a: a[-1], extras)

@@ -39,12 +39,14 @@ per scenario under jit) gets `INVALID_INPUT` and NaN KPIs; the others are untouc
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from tvsjax import controller as _ctl
@@ -52,6 +54,7 @@ from tvsjax import devices as _devices
 from tvsjax import driver as _drv
 from tvsjax import dynamics as _dyn
 from tvsjax import kpis as _kpis
+from tvsjax import surface as _surface
 from tvsjax import tire as _tire
 from tvsjax import validity as _validity
 from tvsjax._numerics import safe_norm
@@ -145,6 +148,13 @@ class SimConfig(eqx.Module):
     - `slipmin`: settings of slip-minimisation allocation, used where the controller's
       `allocation_mode` is "slipmin" (`controller.slipmin_allocation`; array leaves tunable;
       default `SlipMinConfig.closed_loop()`).
+    - `surface_patches`: False when no scenario's road surface uses a patch slot
+      (`surface.patches_in_use`): the plant then skips the patches' coverage
+      (`dynamics.step(..., patches=False)`): the same forward values bit for bit, gradients
+      equal to float rounding (~1e-6 relative) and ~16 % cheaper for the default tuner's
+      step (docs/timings.md, session 22). The tuner sets it from its training and
+      held-out sets (`patches_off_if_unused`); default True. A scenario that does use a patch
+      under False gets `Status.INVALID_INPUT` (NaN KPIs) instead of silently losing it.
     """
 
     duration: float = eqx.field(static=True, default=10.0)
@@ -158,6 +168,7 @@ class SimConfig(eqx.Module):
     allocator: AllocatorConfig = AllocatorConfig()
     chunk: int | None = eqx.field(static=True, default=None)
     slipmin: SlipMinConfig = SlipMinConfig.closed_loop()
+    surface_patches: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if not (self.duration > 0 and math.isfinite(self.duration)):
@@ -248,13 +259,15 @@ def measure(ps: _dyn.PlantState, steer_wheel, config: SimConfig, key, k) -> _ctl
     )
 
 
-def actuate(pp: PlantParams, ps: _dyn.PlantState, cmd: _drv.DriverCommand, hist, line, period):
+def actuate(pp: PlantParams, ps: _dyn.PlantState, cmd: _drv.DriverCommand, hist, line, period,
+            patches: bool = True):  # fmt: skip
     """The plant over one period with the delayed commands (stage 4): the command of period
-    k − n − 1 for the first δ, that of period k − n for the rest (`DelayLine`)."""
+    k − n − 1 for the first δ, that of period k − n for the rest (`DelayLine`). `patches`:
+    `SimConfig.surface_patches`."""
 
     def plant(st, torque, dt):
         inp = _dyn.PlantInput(steer=cmd.steer_wheel, torque=torque, brake=cmd.brake_pressure)
-        return _dyn.step(pp, st, inp, dt)
+        return _dyn.step(pp, st, inp, dt, patches=patches)
 
     if line.split:
         ps_mid, _ = plant(ps, hist[line.n_lag + 1], line.rem)
@@ -348,6 +361,8 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
     # after the loop it is a bit test; used there directly, XLA's CPU fusion duplicated the
     # whole check into every KPI's mask (15 % of the tuner step's instructions, session 20)
     invalid0 = _validity.invalid_code(scenario) != 0
+    if not config.surface_patches:  # the plant would ignore a patch in use (SimConfig)
+        invalid0 = invalid0 | _surface.patches_in_use(pp.surface)
     carry0 = _Carry(
         plant=plant0,
         ctrl=_ctl.ControllerState.initial(),
@@ -376,7 +391,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
             slipmin_config=config.slipmin,
         )
         hist = jnp.concatenate([cout.torque[None], carry.cmd_hist[:-1]], axis=0)
-        ps_new, pout = actuate(pp, ps, cmd, hist, line, period)
+        ps_new, pout = actuate(pp, ps, cmd, hist, line, period, config.surface_patches)
         ps_new, ok = keep_finite(ps_new, ps)
         speed_new = safe_norm(ps_new.vx, ps_new.vy)
         distance = carry.distance + 0.5 * (speed + speed_new) * period
@@ -468,6 +483,15 @@ def chunk_size(n: int, config: SimConfig, shards: int = 1) -> int:
         return 0
     k = -(-per // limit)
     return -(-per // k)
+
+
+def patches_off_if_unused(config: SimConfig, *batches: Scenario) -> SimConfig:
+    """`config` with `surface_patches` False when no scenario of the concrete `batches` (each
+    stacked or single) uses a road patch slot (`surface.patches_in_use`), else `config` as it
+    is. One decision for all the batches, so a job that runs them through one compiled
+    program (the tuner's training and held-out sets) keeps one program."""
+    used = any(bool(np.asarray(_surface.patches_in_use(b.plant.surface))) for b in batches)
+    return config if used else dataclasses.replace(config, surface_patches=False)
 
 
 def simulate_batch(

@@ -206,6 +206,19 @@ def coverage(surface: Surface, gx: ArrayLike, gy: ArrayLike) -> Array:
     return _ramp(gx - x0, w) * _ramp(x1 - gx, w) * _ramp(gy - y0, w) * _ramp(y1 - gy, w)
 
 
+def patches_in_use(surface: Surface) -> Array:
+    """Whether some patch slot of `surface` (a `Surface`, any leading batch axes) can cover a
+    ground point: bool, shape (). A slot whose box is empty by more than the edge width
+    (x_min − x_max > edge or y_min − y_max > edge, as every unused slot's is: `_OFF`) has
+    coverage exactly 0 everywhere, so the plant may skip it (`dynamics.step(...,
+    patches=False)`, `simulate.SimConfig.surface_patches`). A NaN box counts as in use.
+    Traceable; a concrete surface gives a concrete value."""
+    b = jnp.asarray(surface.patch_box)
+    w = jnp.asarray(surface.edge)[..., None]
+    empty = (b[..., 0] - b[..., 1] > w) | (b[..., 2] - b[..., 3] > w)
+    return ~jnp.all(empty)
+
+
 def scales_at(surface: Surface, gx: ArrayLike, gy: ArrayLike) -> tuple[Array, Array]:
     """(friction, stiffness) scale at the wheels' ground positions `gx`, `gy` (4,) [m].
 

@@ -107,11 +107,13 @@ def sensitivities(
     `values`: the design point (default: the base scenario's values; a per-wheel leaf must
     then have equal elements). Units: the parameters' and KPIs' own (`KPI_UNITS`). Run under
     `jax.enable_x64(True)` (and build `base` there) for derivatives accurate to ~1e-8.
+    `sim_config` gets `surface_patches` False where the design point uses no road patch
+    (`simulate.patches_off_if_unused`: the same values, a cheaper derivative).
     """
     import jax
     import jax.numpy as jnp
 
-    from tvsjax.simulate import SimConfig, simulate
+    from tvsjax.simulate import SimConfig, patches_off_if_unused, simulate
 
     names = list(names)
     kpis = list(KPI_NAMES if kpis is None else kpis)
@@ -125,6 +127,10 @@ def sensitivities(
         values = [_scalar_value(base, n) for n in names]
     for n, v in zip(names, values, strict=True):
         _params.set(base, n, float(v))  # eager check: name, shape, finiteness
+    # no road patch coverage where the design point uses none (strict inequalities, so it
+    # uses none nearby either and the derivatives are the same; SimConfig.surface_patches)
+    point = apply_values(base, names, jnp.asarray(values, dtype=jnp.result_type(float)))
+    sim_config = patches_off_if_unused(sim_config, point)
     if mode == "auto":
         mode = jacobian_mode(len(names), len(kpis))
     if mode not in ("jacfwd", "jacrev"):

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tvsjax import config as _config
+from tvsjax import simulate as _sim
 from tvsjax._errors import UserError
 from tvsjax._io import write_json, write_text
 from tvsjax._version import __version__
@@ -95,7 +96,9 @@ def run(spec: TuneSpec, out_dir, *, resume: bool = False, progress: bool = True,
     t_start = time.perf_counter()
     train = _config.build_job(spec.train)
     held = _config.build_job(spec.heldout)
-    sim_config = train.sim_config
+    # one program for both sets: the road patches' coverage is skipped when neither uses
+    # one (SimConfig.surface_patches; the same values, a cheaper gradient)
+    sim_config = _sim.patches_off_if_unused(train.sim_config, train.scenarios, held.scenarios)
     tune = spec.tune
     batch = tune["batch_size"]
     n_train, n_held = len(train.names), len(held.names)
