@@ -175,26 +175,32 @@ def test_gradients_match_finite_differences_2000_plant_steps(x64):
     _grad_check(5.0, NAMES)
 
 
-def _substep_scans(jaxpr, n_substeps):
-    """How many `lax.scan`s of `n_substeps` iterations (plant substep chains) a jaxpr holds,
-    nested ones included."""
+def _scans(jaxpr, length):
+    """How many `lax.scan`s of `length` iterations a jaxpr holds, nested ones included."""
     count = 0
     for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "scan" and eqn.params["length"] == n_substeps:
+        if eqn.primitive.name == "scan" and eqn.params["length"] == length:
             count += 1
         for sub in jaxprs_in_params(eqn.params):
-            count += _substep_scans(sub, n_substeps)
+            count += _scans(sub, length)
     return count
 
 
 def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
     """`SimConfig.save_substeps` (simulate module docstring, Reverse-mode memory): the gradient
     runs each period's substep chain once forward and once transposed; without it the period's
-    recomputation in reverse mode runs the chain a third time. Counted in the traced program
-    (no compile): a regression such as an unnamed output of the substep scan brings the third
-    chain back without changing any value."""
+    recomputation in reverse mode runs the chain a third time. With it the loss-aware
+    allocator's sign orthant is stored too (`allocator.ORTHANT`, `SAVE_SUBSTEPS`), so the dual
+    bisection that chose it (`_dual_orthant`, a loop of `_MU_ITERATIONS` steps) runs once, not
+    again in each recomputed period. Counted in the traced program (no compile): a regression
+    such as an unnamed output of the substep scan brings the third chain back without
+    changing any value."""
+    from tvsjax.allocation.solver import _MU_ITERATIONS
+    from tvsjax.controller import ControllerParams
+
     m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
-    sc = sim.Scenario.default(m)
+    sc = eqx.tree_at(lambda s: s.controller, sim.Scenario.default(m),
+                     ControllerParams.preset("tvsjax"))  # the loss-aware power row
     n_sub = int(sc.plant.n_substeps)
 
     def chains(save):
@@ -203,14 +209,15 @@ def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
         def loss(mass):
             return sim.simulate(params.set(sc, "plant.mass", mass), cfg).kpis["yaw_rms"]
 
-        return _substep_scans(jax.make_jaxpr(jax.grad(loss))(296.0).jaxpr, n_sub)
+        jaxpr = jax.make_jaxpr(jax.grad(loss))(296.0).jaxpr
+        return _scans(jaxpr, n_sub), _scans(jaxpr, _MU_ITERATIONS)
 
-    assert chains(True) == 2
-    assert chains(False) == 3
+    assert chains(True) == (2, 1)
+    assert chains(False) == (3, 2)
     # automatic (the default): stored wherever batches run in chunks, which bound the memory
     # (`simulate.stores_substeps`): CPU devices unless the chunking is switched off
     chunked = jax.local_devices()[0].platform == "cpu"
-    assert chains(None) == (2 if chunked else 3)
+    assert chains(None)[0] == (2 if chunked else 3)
     assert sim.stores_substeps(sim.SimConfig()) is chunked
     assert sim.stores_substeps(sim.SimConfig(chunk=0)) is False
     assert sim.stores_substeps(sim.SimConfig(chunk=64)) is True

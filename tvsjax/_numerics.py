@@ -95,6 +95,15 @@ def sin2_over_x2(x: ArrayLike) -> Array:
     return jnp.where(small, 1.0 - jnp.square(x) / 3.0, jnp.square(jnp.sin(xs) / xs))
 
 
+def first_index(mask: ArrayLike) -> Array:
+    """Index of the first True of a 1-D boolean `mask` (the last index if none), by a
+    min-reduction: XLA:CPU has been seen to mis-select with argmin/argmax of the allocator's
+    candidate arrays inside jit(vmap) (`allocation.solver`)."""
+    mask = jnp.asarray(mask)
+    idx = jnp.arange(mask.shape[0])
+    return jnp.min(jnp.where(mask, idx, mask.shape[0] - 1))
+
+
 def sum4(x: ArrayLike) -> Array:
     """Σ over the trailing axis of length 4 (the four motors) as three adds, left to right.
 

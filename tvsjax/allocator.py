@@ -111,6 +111,7 @@ from tvsjax.allocation.exact import ExactResult, exact_callback, solve_exact
 from tvsjax.allocation.problem import (
     FORCE_SCALE,
     OMEGA_REGEN_MIN,
+    ORTHANT,
     POWER_ROWS,
     TORQUE_SCALE,
     AllocationProblem,
@@ -133,6 +134,7 @@ __all__ = [
     "battery_power",
     "power_slopes",
     "POWER_ROWS",
+    "ORTHANT",
     "solve",
     "yaw_range",
     "solve_exact",

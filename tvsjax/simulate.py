@@ -29,6 +29,9 @@ batches run in chunks (the tuner's gradient, taken chunk by chunk, then stores ~
 device at chunks of 128 × 10 s) and off where a device runs its whole slice as one vmap
 (GPUs by default), whose stored substeps would grow with the batch (~1.2 kB per scenario and
 period). On the default job's small minibatch it makes no difference either way (session 15).
+The same policy stores the loss-aware allocator's sign orthant (`allocator.ORTHANT`, 4
+booleans per period), so the recomputed period also leaves out the search that chose it
+(session 22: the default tuner's gradient in 0.86 of the time).
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
@@ -59,7 +62,7 @@ from tvsjax import tire as _tire
 from tvsjax import validity as _validity
 from tvsjax._numerics import safe_norm
 from tvsjax.allocation.slipmin import SlipMinConfig
-from tvsjax.allocator import AllocationProblem, AllocatorConfig, AllocStatus
+from tvsjax.allocator import ORTHANT, AllocationProblem, AllocatorConfig, AllocStatus
 from tvsjax.controller import Allocation, ControllerParams
 from tvsjax.driver import DriverParams
 from tvsjax.dynamics import PlantParams
@@ -110,10 +113,13 @@ class Scenario(eqx.Module):
         )
 
 
-SAVE_SUBSTEPS = jax.checkpoint_policies.save_only_these_names(_dyn.SUBSTEP_CARRY)
+SAVE_SUBSTEPS = jax.checkpoint_policies.save_only_these_names(_dyn.SUBSTEP_CARRY, ORTHANT)
 """The period checkpoint's policy with `SimConfig.save_substeps`: reverse mode stores each plant
 substep's carry and the step's result (`dynamics.SUBSTEP_CARRY`), so the period's
-recomputation skips the plant (module docstring, Reverse-mode memory)."""
+recomputation skips the plant (module docstring, Reverse-mode memory), and the loss-aware
+allocator's sign orthant (`allocator.ORTHANT`, 4 booleans), so it also skips the
+non-differentiated search that chose it: the default tuner's loss and gradient in 0.86
+(95 % 0.82–0.90) of the time (docs/timings.md, session 22)."""
 
 
 class SimConfig(eqx.Module):

@@ -100,6 +100,12 @@ class AllocationProblem(eqx.Module):
 POWER_ROWS = ("per22", "loss_aware")
 """Forms of the power row: PER's Σ T ω/η (`per22`) and the loss-aware battery power."""
 
+ORTHANT = "tvsjax.allocator.orthant"
+"""The `checkpoint_name` (an identity) the loss-aware solve gives its sign orthant (4 booleans,
+stop-gradient data): a `jax.checkpoint` policy that saves this name stores the choice, and the
+recomputation in reverse mode then leaves out what made it (stage A, the levels and the dual
+bisection, `_dual_orthant`; `simulate.SAVE_SUBSTEPS`)."""
+
 
 def power_slopes(omega_m: ArrayLike, eta_m: ArrayLike):
     """Loss-aware power-row slopes (s⁺, s⁻), W per N·m, for T > 0 and T < 0 (issue 10).

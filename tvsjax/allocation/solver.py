@@ -12,10 +12,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+from jax.ad_checkpoint import checkpoint_name
 
-from tvsjax._numerics import sum4
+from tvsjax._numerics import first_index, sum4
 from tvsjax.allocation.problem import (
     FORCE_SCALE,
+    ORTHANT,
     TORQUE_SCALE,
     AllocationProblem,
     AllocationResult,
@@ -271,7 +273,7 @@ def _orthant_max(a, pp, pn, lb, ub, plo, phi):
     val, fixed, tfix = jax.vmap(_knapsack_max, in_axes=(None, 0, 0, 0, 0, 0))(
         a, po, lbo, ubo, plo_o, phi_o)
     score = jnp.where(jnp.any(feas), jnp.where(feas, val, -jnp.inf), val)
-    k = _first_index(score >= jnp.max(score))
+    k = first_index(score >= jnp.max(score))
     return val[k], fixed[k], tfix[k]
 
 
@@ -354,13 +356,6 @@ def _dual_orthant(tref, c, a, pp, pn, eps, lb, ub, b, phi):
     hi0 = jnp.asarray(np.log(_MU_RANGE[1]), dt)
     _, hi = jax.lax.fori_loop(0, _MU_ITERATIONS, body, (lo0, hi0))
     return power(hi)[1] >= 0
-
-
-def _first_index(mask):
-    """Index of the first True of a 1-D mask (0 if none), by a min-reduction: XLA:CPU has
-    been seen to mis-select with argmin/argmax of these candidate arrays inside jit(vmap)."""
-    idx = jnp.arange(mask.shape[0])
-    return jnp.min(jnp.where(mask, idx, mask.shape[0] - 1))
 
 
 def _orthant_box(sigma, lb, ub):
@@ -583,7 +578,7 @@ def _solve_loss_aware(problem: AllocationProblem, config: AllocatorConfig) -> Al
     ptol = _rtol(dt) * (1.0 + jnp.sum(jnp.abs(pp_ * t_a)))
     over = jnp.sum(_pk(pp_, pn_, t_a)) > phi_ + ptol
     sigma_dual = _dual_orthant(tref_, c_, a_, pp_, pn_, eps_, lb_, ub_, b_, phi_)
-    sigma = sg(jnp.where(over, sigma_dual, t_a >= 0))
+    sigma = checkpoint_name(sg(jnp.where(over, sigma_dual, t_a >= 0)), ORTHANT)  # see ORTHANT
     lo, hi = _orthant_box(sigma, problem.lb, problem.ub)
     lin = AllocationProblem(
         lb=lo, ub=hi, c_t2f=problem.c_t2f, direction=problem.direction, a_eq=problem.a_eq,
