@@ -31,7 +31,7 @@ device at chunks of 128 × 10 s) and off where a device runs its whole slice as 
 period). On the default job's small minibatch it makes no difference either way (session 15).
 The same policy stores the loss-aware allocator's sign orthant (`allocator.ORTHANT`, 4
 booleans per period), so the recomputed period also leaves out the search that chose it
-(session 22: the default tuner's gradient in 0.86 of the time).
+(session 22: the default tuner's gradient at 128 × 1 s in 0.85 of the time).
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
@@ -118,8 +118,8 @@ SAVE_SUBSTEPS = jax.checkpoint_policies.save_only_these_names(_dyn.SUBSTEP_CARRY
 substep's carry and the step's result (`dynamics.SUBSTEP_CARRY`), so the period's
 recomputation skips the plant (module docstring, Reverse-mode memory), and the loss-aware
 allocator's sign orthant (`allocator.ORTHANT`, 4 booleans), so it also skips the
-non-differentiated search that chose it: the default tuner's loss and gradient in 0.86
-(95 % 0.82–0.90) of the time (docs/timings.md, session 22)."""
+non-differentiated search that chose it: the default tuner's loss and gradient at 128 × 1 s
+in 0.85 (95 % 0.81–0.90) of the time (docs/timings.md, session 22)."""
 
 
 class SimConfig(eqx.Module):
