@@ -108,7 +108,8 @@ def sensitivities(
     then have equal elements). Units: the parameters' and KPIs' own (`KPI_UNITS`). Run under
     `jax.enable_x64(True)` (and build `base` there) for derivatives accurate to ~1e-8.
     `sim_config` gets `surface_patches` False where the design point uses no road patch
-    (`simulate.patches_off_if_unused`: the same values, a cheaper derivative).
+    (`simulate.patches_off_if_unused`: the same values; it saved ~16 % of the tuner's reverse
+    mode, docs/timings.md, session 22, and was not timed here).
     """
     import jax
     import jax.numpy as jnp
