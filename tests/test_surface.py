@@ -194,7 +194,9 @@ def test_patches_in_use_is_whether_some_slot_can_cover_a_point():
         s = eqx.tree_at(lambda q: q.patch_box, Surface.uniform(), box)
         assert bool(patches_in_use(s)) is in_use
         assert bool(jnp.any(coverage(s, gx, jnp.zeros_like(gx))[0] > 0)) is in_use
-    nan_box = eqx.tree_at(lambda q: q.patch_box, step, step.patch_box.at[1, 0].set(jnp.nan))
+    bare = Surface.uniform()  # an unused slot with one NaN bound: its coverage is NaN
+    nan_box = eqx.tree_at(lambda q: q.patch_box, bare, bare.patch_box.at[1, 0].set(jnp.nan))
+    assert bool(jnp.isnan(coverage(nan_box, gx, jnp.zeros_like(gx))[1]).all())
     assert bool(patches_in_use(nan_box))
 
 

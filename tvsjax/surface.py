@@ -211,12 +211,12 @@ def patches_in_use(surface: Surface) -> Array:
     ground point: bool, shape (). A slot whose box is empty by more than the edge width
     (x_min − x_max > edge or y_min − y_max > edge, as every unused slot's is: `_OFF`) has
     coverage exactly 0 everywhere, so the plant may skip it (`dynamics.step(...,
-    patches=False)`, `simulate.SimConfig.surface_patches`). A NaN box counts as in use.
-    Traceable; a concrete surface gives a concrete value."""
+    patches=False)`, `simulate.SimConfig.surface_patches`). A slot with a non-finite bound
+    (or a NaN edge) counts as in use. Traceable; a concrete surface gives a concrete value."""
     b = jnp.asarray(surface.patch_box)
     w = jnp.asarray(surface.edge)[..., None]
-    empty = (b[..., 0] - b[..., 1] > w) | (b[..., 2] - b[..., 3] > w)
-    return ~jnp.all(empty)
+    gap = (b[..., 0] - b[..., 1] > w) | (b[..., 2] - b[..., 3] > w)
+    return ~jnp.all(gap & jnp.all(jnp.isfinite(b), axis=-1))
 
 
 def scales_at(surface: Surface, gx: ArrayLike, gy: ArrayLike) -> tuple[Array, Array]:
