@@ -51,7 +51,7 @@ def _bench_module():
 
 
 def measure(batch, duration, repeats, save_substeps=None, whole_minibatch=False,
-            surface_patches=False):
+            keep_patches=False):
     import equinox as eqx
 
     from tvsjax import simulate as sim
@@ -60,7 +60,7 @@ def measure(batch, duration, repeats, save_substeps=None, whole_minibatch=False,
 
     sc = _bench_module().scenario_batch(batch, duration)
     cfg = sim.SimConfig(duration=duration, save_substeps=save_substeps)
-    if not surface_patches:  # the tuner's choice (tvsjax.tuning.loop)
+    if not keep_patches:  # the tuner's choice (tvsjax.tuning.loop)
         cfg = sim.patches_off_if_unused(cfg, sc)
     spec = tune.default_spec()
     objective, robust = S._static(spec)

@@ -118,6 +118,7 @@ def sum4(x: ArrayLike) -> Array:
         raise ValueError(f"sum4 needs a trailing axis of length 4, got shape {x.shape}")
     return ((x[..., 0] + x[..., 1]) + x[..., 2]) + x[..., 3]
 
+
 # π/2 = P1 + P2 + P3 (Cephes' DP1..DP3 for π/4, doubled): P1 and P2 have few significant bits,
 # so q·P1 and q·P2 are exact for the quadrant counts q of |x| up to ~10⁵.
 _P1, _P2, _P3 = 1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8

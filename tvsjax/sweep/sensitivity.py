@@ -126,11 +126,11 @@ def sensitivities(
     sim_config = SimConfig() if sim_config is None else sim_config
     if values is None:
         values = [_scalar_value(base, n) for n in names]
+    point = base
     for n, v in zip(names, values, strict=True):
-        _params.set(base, n, float(v))  # eager check: name, shape, finiteness
+        point = _params.set(point, n, float(v))  # eager check: name, shape, finiteness
     # no road patch coverage where the design point uses none (strict inequalities, so it
     # uses none nearby either and the derivatives are the same; SimConfig.surface_patches)
-    point = apply_values(base, names, jnp.asarray(values, dtype=jnp.result_type(float)))
     sim_config = patches_off_if_unused(sim_config, point)
     if mode == "auto":
         mode = jacobian_mode(len(names), len(kpis))
