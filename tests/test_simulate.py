@@ -189,12 +189,12 @@ def _scans(jaxpr, length):
 def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
     """`SimConfig.save_substeps` (simulate module docstring, Reverse-mode memory): the gradient
     runs each period's substep chain once forward and once transposed; without it the period's
-    recomputation in reverse mode runs the chain a third time. With it the loss-aware
-    allocator's sign orthant is stored too (`allocator.ORTHANT`, `SAVE_SUBSTEPS`), so the dual
-    bisection that chose it (`_dual_orthant`, a loop of `_MU_ITERATIONS` steps) runs once, not
-    again in each recomputed period. Counted in the traced program (no compile): a regression
-    such as an unnamed output of the substep scan brings the third chain back without
-    changing any value."""
+    recomputation in reverse mode runs the chain a third time. Either way the loss-aware
+    allocator's sign orthant is stored (`allocator.ORTHANT`; `SAVE_SUBSTEPS`, `SAVE_ORTHANT`), so
+    the dual bisection that chose it (`_dual_orthant`, a loop of `_MU_ITERATIONS` steps) runs
+    once, not again in each recomputed period. Counted in the traced program (no compile): a
+    regression such as an unnamed output of the substep scan brings the third chain back
+    without changing any value."""
     from tvsjax.allocation.solver import _MU_ITERATIONS
     from tvsjax.controller import ControllerParams
 
@@ -212,13 +212,19 @@ def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
         jaxpr = jax.make_jaxpr(jax.grad(loss))(296.0).jaxpr
         return _scans(jaxpr, n_sub), _scans(jaxpr, _MU_ITERATIONS)
 
-    assert chains(True) == (2, 1)
-    assert chains(False) == (3, 2)
     # automatic (the default): stored wherever batches run in chunks, which bound the memory
-    # (`simulate.stores_substeps`): CPU devices unless the chunking is switched off
+    # (`simulate.stores_substeps`): CPU devices unless the chunking is switched off. The
+    # policy is chosen by `stores_substeps` alone, so where the automatic choice is "stored"
+    # its trace is the explicit True's, which is then not traced a second time (each trace of
+    # this gradient takes ~12 s of the suite)
     chunked = jax.local_devices()[0].platform == "cpu"
-    assert chains(None)[0] == (2 if chunked else 3)
     assert sim.stores_substeps(sim.SimConfig()) is chunked
+    assert sim.stores_substeps(sim.SimConfig(save_substeps=True)) is True
+    assert sim.stores_substeps(sim.SimConfig(save_substeps=False)) is False
+    assert chains(None) == ((2, 1) if chunked else (3, 1))
+    if not chunked:
+        assert chains(True) == (2, 1)
+    assert chains(False) == (3, 1)
     assert sim.stores_substeps(sim.SimConfig(chunk=0)) is False
     assert sim.stores_substeps(sim.SimConfig(chunk=64)) is True
     assert sim.stores_substeps(sim.SimConfig(chunk=64, save_substeps=False)) is False

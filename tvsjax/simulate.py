@@ -31,7 +31,9 @@ device at chunks of 128 × 10 s) and off where a device runs its whole slice as 
 period). On the default job's small minibatch it makes no difference either way (session 15).
 The same policy stores the loss-aware allocator's sign orthant (`allocator.ORTHANT`, 4
 booleans per period), so the recomputed period also leaves out the search that chose it
-(session 22: the default tuner's gradient at 128 × 1 s in 0.85 of the time).
+(session 22: the default tuner's gradient at 128 × 1 s in 0.85 of the time); without
+`save_substeps` the period checkpoint stores that orthant alone (`SAVE_ORTHANT`; session 23:
+the same gradient with `save_substeps` off in 0.89 of the time, bit for bit the same values).
 
 Robustness: a failure in one scenario never spoils the others. If a period produces a non-
 finite plant state, that scenario's state is frozen at its last finite value and its status
@@ -120,6 +122,14 @@ recomputation skips the plant (module docstring, Reverse-mode memory), and the l
 allocator's sign orthant (`allocator.ORTHANT`, 4 booleans), so it also skips the
 non-differentiated search that chose it: the default tuner's loss and gradient at 128 × 1 s
 in 0.85 (95 % 0.81–0.90) of the time (docs/timings.md, session 22)."""
+
+SAVE_ORTHANT = jax.checkpoint_policies.save_only_these_names(ORTHANT)
+"""The period checkpoint's policy without `SimConfig.save_substeps` (GPUs by default): only the
+loss-aware allocator's sign orthant is stored (4 booleans per scenario and period), so the
+recomputed period runs the plant again but not the search that chose the orthant. Measured on
+CPU (docs/timings.md, session 23; the default tuner's loss and gradient at 128 × 1 s on one
+device, `save_substeps` off, against storing nothing): 0.885 (95 % 0.83–0.94) of the time,
+the loss and gradient bit for bit the same."""
 
 
 class SimConfig(eqx.Module):
@@ -413,7 +423,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
         )
         return new, (rec, cout.problem if config.record_allocation else None)
 
-    policy = SAVE_SUBSTEPS if stores_substeps(config) else None  # None: save nothing
+    policy = SAVE_SUBSTEPS if stores_substeps(config) else SAVE_ORTHANT
     body = jax.checkpoint(period_step, policy=policy) if config.checkpoint else period_step
     final, (trace, problems) = jax.lax.scan(body, carry0, jnp.arange(n_steps))
     window = jnp.minimum(man.duration, n_steps * period)

@@ -104,7 +104,7 @@ ORTHANT = "tvsjax.allocator.orthant"
 """The `checkpoint_name` (an identity) the loss-aware solve gives its sign orthant (4 booleans,
 stop-gradient data): a `jax.checkpoint` policy that saves this name stores the choice, and the
 recomputation in reverse mode then leaves out what made it (stage A, the levels and the dual
-bisection, `_dual_orthant`; `simulate.SAVE_SUBSTEPS`)."""
+bisection, `_dual_orthant`; `simulate.SAVE_SUBSTEPS`, `simulate.SAVE_ORTHANT`)."""
 
 
 def power_slopes(omega_m: ArrayLike, eta_m: ArrayLike):
