@@ -36,6 +36,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from tvsjax import manoeuvres as _man
+from tvsjax._numerics import first_index
 from tvsjax._param import param
 from tvsjax.manoeuvres import Manoeuvre
 from tvsjax.steering import SteeringParams
@@ -91,7 +92,11 @@ def _pure_pursuit(dp: DriverParams, ds: DriverState, m: Manoeuvre, x, y, psi, sp
     s = m.path_s
     d2 = jnp.square(m.path_x - x) + jnp.square(m.path_y - y)
     window = (s >= ds.path_s - 2.0) & (s <= ds.path_s + 10.0)
-    idx = jnp.argmin(jnp.where(window, d2, jnp.inf))
+    d2w = jnp.where(window, d2, jnp.inf)
+    # argmin's index (the first minimum; the first NaN if any, where the min is NaN) from two
+    # plain reductions: XLA:CPU's (value, index) reduction of argmin took twice as long at 128
+    # cars x N_PATH points (118 vs 62 us a period; 2.5 % of the forward loop, session 23)
+    idx = first_index((d2w == jnp.min(d2w)) | jnp.isnan(d2w))
     s_near = s[idx]
     look = jnp.maximum(m.lookahead_min, m.lookahead_time * speed)
     s_t = s_near + look

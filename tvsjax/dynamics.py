@@ -861,7 +861,10 @@ def linearise(
     d_sec = spin_entry(secant * d_slip[3])  # <= 0
     target = jnp.minimum(-jnp.abs(d_own), p.spin_floor * d_sec)
     e = sg((d_own - target) * jw / p.r_eff)
-    dfx = dfx.at[3].add(e)
+    # dfx.at[3].add(e) as a select: the same values, but elementwise, so it fuses into its
+    # consumers where XLA:CPU emitted the scatter as its own dynamic-update-slice loop (27.7 us
+    # at 128 cars, 3 % of the forward loop's profile, session 23)
+    dfx = jnp.where(on_spin > 0, dfx + e, dfx)
     dw = _Wheel(
         fx=dfx, fy=dfy, fxb=dfx * cs - dfy * sn, fyb=dfx * sn + dfy * cs, t_brake=dtb, t_rr=dtrr
     )
