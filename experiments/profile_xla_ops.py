@@ -1,4 +1,5 @@
-"""Where the tuner's gradient spends its time, per XLA operation of the compiled program.
+"""Where the tuner's gradient (or the forward closed loop) spends its time, per XLA operation
+of the compiled program.
 
 `experiments/profile_gradient.py` times the closed loop's stages one by one; this script looks
 inside the ONE program the tuner runs: the default job's loss, value and gradient with respect
@@ -18,6 +19,11 @@ file and joins every executed thunk to its instruction in the compiled HLO text 
   its root instruction's line);
 - by thunk (the largest single operations, with call counts).
 
+`--program forward` profiles the forward closed loop instead: `simulate.simulate_batch` on
+`experiments/bench_closed_loop.py`'s mixed manoeuvre set of `--batch` scenarios × `--duration`
+s, with the simulator's default settings (patch coverage kept, as `tvsjax simulate` runs it);
+its thunks are all in the phase `other` (no transformation path), so read it by source line.
+
 Shares are of the summed leaf thunks (loops and calls contain their bodies' events and are
 left out). Profiling adds a fixed cost per thunk (the profiled execution takes about twice the
 unprofiled run on the 2-core development VM, both printed), so many small operations are
@@ -27,8 +33,8 @@ with a minimal protobuf schema of the few `tsl/profiler/protobuf/xplane.proto` f
 here (event names and durations), so no profiler package is needed, only `protobuf`
 (installed with the `test` extra's Ray; else `pip install protobuf`).
 
-    python experiments/profile_xla_ops.py [--batch 1024] [--duration 1.0] [--depth 3]
-        [--top 25] [--out runs/profile_xla_ops]
+    python experiments/profile_xla_ops.py [--program step|forward] [--batch 1024]
+        [--duration 1.0] [--depth 3] [--top 25] [--out runs/profile_xla_ops]
 """
 
 from __future__ import annotations
@@ -222,8 +228,33 @@ def tuner_call(batch: int, duration: float | None = None):
             robust), job
 
 
+def forward_call(batch: int, duration: float):
+    """(jitted `simulate.simulate_batch` on one device, its scenario batch) for `--program
+    forward`: `experiments/bench_closed_loop.py`'s manoeuvre set and settings."""
+    import jax
+
+    from tvsjax import simulate
+
+    bench = _sibling("bench_closed_loop")
+    cfg = simulate.SimConfig(duration=duration)
+    return jax.jit(lambda sc: simulate.simulate_batch(sc, cfg, devices=1)), (
+        bench.scenario_batch(batch, duration),)
+
+
+def _sibling(name: str):
+    """Another script of this folder, imported as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--program", choices=("step", "forward"), default="step",
+                    help="the tuner's loss and gradient (default) or the forward closed loop")
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--duration", type=float, default=1.0)
     ap.add_argument("--depth", type=int, default=3, help="op path components to group by")
@@ -248,13 +279,16 @@ def main(argv=None) -> int:
     from tvsjax.tuning import step as S
 
     try:
-        call, _ = tuner_call(args.batch, args.duration)
+        if args.program == "forward":
+            fn, call = forward_call(args.batch, args.duration)
+        else:
+            fn, (call, _) = S._loss_and_grad_jit, tuner_call(args.batch, args.duration)
     except UserError as exc:  # e.g. a duration that ends before a turn's events
         print(f"profile_xla_ops: --duration {args.duration}: {exc}", file=sys.stderr)
         return 2
 
     t0 = time.perf_counter()
-    lowered = S._loss_and_grad_jit.lower(*call)
+    lowered = fn.lower(*call)
     compiled = lowered.compile()
     t_compile = time.perf_counter() - t0
     hlo = getattr(compiled, "compiled", compiled).as_text()
@@ -293,7 +327,8 @@ def main(argv=None) -> int:
     def pct(ps):
         return round(100.0 * ps / whole, 2) if whole else 0.0
 
-    print(f"tuning loss value+gradient, {args.batch} x {args.duration} s, one CPU device: "
+    what = "forward closed loop" if args.program == "forward" else "tuning loss value+gradient"
+    print(f"{what}, {args.batch} x {args.duration} s, one CPU device: "
           f"compile {t_compile:.1f} s, run {t_run:.2f} s, profiled run {executed:.2f} s "
           f"({t_profiled:.1f} s with the profile's collection), "
           f"{sum(count[k] for k in thunks)} thunk events ({pct(unmatched)} % not matched)")
@@ -315,7 +350,7 @@ def main(argv=None) -> int:
               f"{source_of(stacks.get(name, []))}")
     out = pathlib.Path(args.out)
     write_json(out / "summary.json", {
-        "batch": args.batch, "duration_s": args.duration, "devices": 1,
+        "program": args.program, "batch": args.batch, "duration_s": args.duration, "devices": 1,
         "compile_s": t_compile, "run_s": t_run, "profiled_run_s": executed,
         "profiled_with_collection_s": t_profiled,
         "unmatched_percent": pct(unmatched),
