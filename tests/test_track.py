@@ -101,3 +101,37 @@ def test_path_time_is_the_time_to_cover_the_path():
     out = kpis.tracking(tr, m, jnp.asarray(t[-1]))
     assert float(out["path_time"]) == pytest.approx(ahead / 10.0, rel=1e-3)
     assert float(out["path_error"]) < 0.1
+
+
+def test_pure_pursuit_nearest_point_is_argmins():
+    """The driver's nearest path point (`driver._pure_pursuit`, a min-reduction and the first
+    index reaching it) is the one `jnp.argmin` picks over the window: the first of equal
+    minima, the first NaN where a distance is NaN, index 0 where the window is empty."""
+    import equinox as eqx
+    import jax
+
+    from tvsjax import driver
+
+    m = man.skidpad(11.0, duration=2.0)
+    # a tie: path point i + 1 moved to the mirror image of point i about a pose 1 cm from it,
+    # so the two squared distances are the same float; the first one must win
+    i = 150
+    x_t, y_t = float(m.path_x[i]) + 0.01, float(m.path_y[i])
+    m = eqx.tree_at(lambda q: (q.path_x, q.path_y), m, (
+        m.path_x.at[i + 1].set(2 * x_t - m.path_x[i]), m.path_y.at[i + 1].set(y_t)))
+    dp, s = driver.DriverParams.default(), np.asarray(m.path_s)
+    nearest = jax.jit(lambda ds, x, y: driver._pure_pursuit(dp, ds, m, x, y, 0.0, 10.0)[1])
+    d2 = jnp.square(m.path_x - x_t) + jnp.square(m.path_y - y_t)
+    assert d2[i] == d2[i + 1] == jnp.min(d2)
+    rng = np.random.default_rng(0)
+    cases = [(float(s[i]), x_t, y_t)]
+    cases += [(float(rng.uniform(0, s[-1])), float(rng.uniform(-30, 30)),
+               float(rng.uniform(-5, 50))) for _ in range(20)]
+    cases += [(1e4, 0.0, 0.0), (5.0, float("nan"), 0.0)]  # an empty window; a NaN position
+    for s_prev, x, y in cases:
+        ds = driver.DriverState(speed_integral=jnp.float32(0.0), path_s=jnp.float32(s_prev))
+        d2 = jnp.square(m.path_x - x) + jnp.square(m.path_y - y)
+        window = (m.path_s >= s_prev - 2.0) & (m.path_s <= s_prev + 10.0)
+        ref = s[int(jnp.argmin(jnp.where(window, d2, jnp.inf)))]
+        got = float(nearest(ds, jnp.float32(x), jnp.float32(y)))
+        assert got == ref or (np.isnan(got) and np.isnan(ref)), (s_prev, x, y)
