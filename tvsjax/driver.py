@@ -94,8 +94,9 @@ def _pure_pursuit(dp: DriverParams, ds: DriverState, m: Manoeuvre, x, y, psi, sp
     window = (s >= ds.path_s - 2.0) & (s <= ds.path_s + 10.0)
     d2w = jnp.where(window, d2, jnp.inf)
     # argmin's index (the first minimum; the first NaN if any, where the min is NaN) from two
-    # plain reductions: XLA:CPU's (value, index) reduction of argmin took twice as long at 128
-    # cars x N_PATH points (118 vs 62 us a period; 2.5 % of the forward loop, session 23)
+    # plain reductions: XLA:CPU's (value, index) reduction of argmin took 138 us a period at
+    # 128 cars x N_PATH points in the forward loop (2.5 % of it), and twice as long as these
+    # two in a micro-benchmark (118 vs 62 us a call; docs/timings.md, session 23)
     idx = first_index((d2w == jnp.min(d2w)) | jnp.isnan(d2w))
     s_near = s[idx]
     look = jnp.maximum(m.lookahead_min, m.lookahead_time * speed)
