@@ -22,7 +22,8 @@ file and joins every executed thunk to its instruction in the compiled HLO text 
 `--program forward` profiles the forward closed loop instead: `simulate.simulate_batch` on
 `experiments/bench_closed_loop.py`'s mixed manoeuvre set of `--batch` scenarios × `--duration`
 s, with the simulator's default settings (patch coverage kept, as `tvsjax simulate` runs it);
-its thunks are all in the phase `other` (no transformation path), so read it by source line.
+there is no reverse pass, so the phase `forward` marks only the plant's own forward-mode
+tangents (`dynamics.linearise`) and the rest is `other`: read it by source line.
 
 Shares are of the summed leaf thunks (loops and calls contain their bodies' events and are
 left out). Profiling adds a fixed cost per thunk (the profiled execution takes about twice the
