@@ -2,8 +2,10 @@
 
 The tuner's gradient costs several times its forward run (issue 11's target: at most 4x at
 1024 scenarios x 10 s). This script times, per car-step and per stage, the stage alone and the
-stage with its reverse pass (`jax.vjp` applied to a cotangent of ones, with respect to every
-float input: state and parameters), each vmapped over the batch and jitted alone, timed as
+stage with its reverse pass (`jax.vjp` applied to a cotangent of ones, with respect to the
+float inputs the tuner's gradient flows through: states, commands and the controller's
+parameters, not the driver's or the plant's, which the tuner holds constant), each vmapped
+over the batch and jitted alone, timed as
 `experiments/profile_closed_loop.py` times its stages (8 calls inside a `lax.scan` whose carry
 perturbs the inputs, median of `--repeats`). Stages: the driver, the allocator, the
 whole controller step, one plant substep (W-method with W held
@@ -109,8 +111,10 @@ def profile(batch: int, duration: float, repeats: int, loss: bool = True,
     def driver_stage(ps, ds, dp, m, t):
         return drv.step(dp, ds, m, t, ps.x, ps.y, ps.psi, safe_norm(ps.vx, ps.vy), period)
 
+    # reverse with respect to the plant and driver states (the driver's parameters are not
+    # tuned: per-car cotangents for them would be work the tuner never does)
     rows.append(_pair(prof, "driver", jax.vmap(driver_stage),
-                      (ps, ds0, sc.driver, sc.manoeuvre, t_now), batch, repeats, 3, (0, 1, 4)))
+                      (ps, ds0, sc.driver, sc.manoeuvre, t_now), batch, repeats, 2, (0, 1, 4)))
 
     def meas_of(ps, sw):
         return ctl.Measurement(vx=ps.vx, vy=ps.vy, r=ps.r, omega=ps.omega, ax=ps.ax, ay=ps.ay,
@@ -141,8 +145,11 @@ def profile(batch: int, duration: float, repeats: int, loss: bool = True,
         integ = dataclasses.replace(pp.integrator, frozen_jacobian=frozen)
         p_int = pp.with_integrator(integ)
         label = "W frozen in reverse" if frozen else "exact derivative"
+        # reverse with respect to state, torque, brake, loads and wheel angles, not the plant's
+        # parameters (45 leaves, 108 floats a car), which the tuner never differentiates: with
+        # them this row gave 7.8x at 128 cars (session 22), without them 4.5x (session 23)
         rows.append(_pair(prof, f"plant: one substep x{n_sub} ({label})", jax.vmap(sub),
-                          (ps, torque, brake_p, loads0, angles, p_int), batch, repeats, 6,
+                          (ps, torque, brake_p, loads0, angles, p_int), batch, repeats, 5,
                           (0, 1, 2, 3), scale=n_sub))
 
     # the whole closed loop as the tuner differentiates it: the default job's loss
