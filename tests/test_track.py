@@ -6,11 +6,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tvsjax import circuits, config, kpis
+from tvsjax import circuits, config, driver, kpis
 from tvsjax import manoeuvres as man
 from tvsjax._errors import UserError
 
@@ -107,11 +109,6 @@ def test_pure_pursuit_nearest_point_is_argmins():
     """The driver's nearest path point (`driver._pure_pursuit`, a min-reduction and the first
     index reaching it) is the one `jnp.argmin` picks over the window: the first of equal
     minima, the first NaN where a distance is NaN, index 0 where the window is empty."""
-    import equinox as eqx
-    import jax
-
-    from tvsjax import driver
-
     m = man.skidpad(11.0, duration=2.0)
     # a tie: path point i + 1 moved to the mirror image of point i about a pose 1 cm from it,
     # so the two squared distances are the same float; the first one must win
@@ -133,5 +130,4 @@ def test_pure_pursuit_nearest_point_is_argmins():
         d2 = jnp.square(m.path_x - x) + jnp.square(m.path_y - y)
         window = (m.path_s >= s_prev - 2.0) & (m.path_s <= s_prev + 10.0)
         ref = s[int(jnp.argmin(jnp.where(window, d2, jnp.inf)))]
-        got = float(nearest(ds, jnp.float32(x), jnp.float32(y)))
-        assert got == ref or (np.isnan(got) and np.isnan(ref)), (s_prev, x, y)
+        assert float(nearest(ds, jnp.float32(x), jnp.float32(y))) == ref, (s_prev, x, y)
