@@ -5,7 +5,8 @@ inputs.
 The bounds are the module docstring's: within 1.5e-7 for sin and cos (float32's spacing at 1
 is 1.19e-7, so about one unit there), 3e-7 for atan2's angle in [−π, π] (the spacing at π is
 2.4e-7). Derivatives must be the exact ones (cos, −sin; (x·dy − y·dx)/(x² + y²)), and float64
-inputs must take the library's functions bit for bit.
+inputs must take the library's functions bit for bit. `all_finite` is checked against its
+definition, the per-leaf `np.isfinite(...).all()`.
 """
 
 from __future__ import annotations
@@ -117,3 +118,32 @@ def test_float64_takes_the_library_functions_bit_for_bit(x64):
     np.testing.assert_array_equal(tan(x / 20), jnp.tan(x / 20))
     np.testing.assert_array_equal(atan2(x, x[::-1]), jnp.arctan2(x, x[::-1]))
     np.testing.assert_array_equal(sin_within_half_pi(x / 20), jnp.sin(x / 20))
+
+
+def test_all_finite_is_the_per_leaf_test_over_every_inexact_leaf():
+    """`all_finite` (the closed loop's NaN guard, the allocator's and the validity check's
+    input tests) against its definition, the `and` of `np.isfinite(leaf).all()` over the float
+    and complex leaves: one non-finite entry anywhere (NaN, ±inf, a complex NaN) makes it False,
+    integer and boolean leaves are not looked at, a tree without inexact leaves is True, and
+    under `vmap` each item gets its own flag."""
+    from tvsjax._numerics import all_finite
+
+    def reference(tree):
+        return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(tree)
+                   if np.issubdtype(np.asarray(x).dtype, np.inexact))
+
+    base = {"s": jnp.float32(1.0), "v": jnp.arange(4.0), "m": jnp.ones((2, 3)),
+            "i": jnp.array([1, 2], jnp.int32), "b": jnp.array(True), "z": jnp.array([1 + 2j])}
+    cases = [base]
+    for key, idx in (("s", ()), ("v", 2), ("m", (1, 2)), ("z", 0)):
+        for bad in (np.nan, np.inf, -np.inf):
+            tree = dict(base)
+            tree[key] = base[key].at[idx].set(bad) if idx != () else jnp.float32(bad)
+            cases.append(tree)
+    for tree in cases:
+        assert bool(jax.jit(all_finite)(tree)) == reference(tree)
+    assert not reference(cases[1]) and reference(cases[0])  # the cases include both answers
+    assert bool(all_finite({"i": jnp.arange(3)})) and bool(all_finite([]))
+    batch = jnp.stack([jnp.arange(4.0), jnp.array([0.0, np.nan, 1.0, 2.0]), jnp.zeros(4)])
+    flags = jax.vmap(lambda row: all_finite({"row": row, "c": jnp.float32(2.0)}))(batch)
+    np.testing.assert_array_equal(np.asarray(flags), [True, False, True])

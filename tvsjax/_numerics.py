@@ -104,6 +104,20 @@ def first_index(mask: ArrayLike) -> Array:
     return jnp.min(jnp.where(mask, idx, mask.shape[0] - 1))
 
 
+def all_finite(tree) -> Array:
+    """True where every inexact (float or complex) leaf of `tree` is finite: one reduction
+    over all its leaves, raveled and concatenated (a scalar; under `vmap` one flag per item).
+
+    One reduction instead of one `isfinite`-and-`all` per leaf joined by `and`: XLA's CPU
+    backend copied that chain of per-leaf tests into every fused consumer of the flag (the
+    closed loop's NaN guard and the allocator's input check select every leaf with it)."""
+    leaves = [jnp.ravel(x) for x in jax.tree.leaves(tree)
+              if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+    if not leaves:
+        return jnp.asarray(True)
+    return jnp.all(jnp.isfinite(jnp.concatenate(leaves)))
+
+
 def sum4(x: ArrayLike) -> Array:
     """Σ over the trailing axis of length 4 (the four motors) as three adds, left to right.
 

@@ -62,7 +62,7 @@ from tvsjax import kpis as _kpis
 from tvsjax import surface as _surface
 from tvsjax import tire as _tire
 from tvsjax import validity as _validity
-from tvsjax._numerics import safe_norm
+from tvsjax._numerics import all_finite, safe_norm
 from tvsjax.allocation.slipmin import SlipMinConfig
 from tvsjax.allocator import ORTHANT, AllocationProblem, AllocatorConfig, AllocStatus
 from tvsjax.controller import Allocation, ControllerParams
@@ -220,12 +220,7 @@ class _Carry(eqx.Module):
 
 
 def _finite_tree(tree) -> Array:
-    leaves = [
-        jnp.all(jnp.isfinite(x))
-        for x in jax.tree.leaves(tree)
-        if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
-    ]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+    return all_finite(tree)
 
 
 def _n_steps(config: SimConfig, period: float) -> int:

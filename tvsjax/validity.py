@@ -31,6 +31,7 @@ import numpy as np
 from jax import Array
 
 from tvsjax import params as _params
+from tvsjax._numerics import all_finite as _all_finite
 
 NONFINITE_GAIN = 1
 NONFINITE = 2
@@ -137,18 +138,8 @@ def _float_leaves(tree) -> list[Array]:
 def invalid_code(scenario) -> Array:
     """Bit set (int32, shape ()) of what is wrong with ONE scenario; 0 = valid (module
     docstring). Pure, traceable: use under jit and vmap."""
-    gains_finite = jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(_params.get(scenario, n))) for n in GAINS])
-    )
-    all_finite = jnp.all(
-        jnp.stack(
-            [
-                jnp.all(jnp.isfinite(x))
-                for g in _GROUPS
-                for x in _float_leaves(getattr(scenario, g))
-            ]
-        )
-    )
+    gains_finite = _all_finite([_params.get(scenario, n) for n in GAINS])
+    all_finite = _all_finite([x for g in _GROUPS for x in _float_leaves(getattr(scenario, g))])
     in_range = jnp.all(jnp.stack([_in_range(n, _params.get(scenario, n)) for n in RANGES]))
     # a NaN is not "in range" either; report it as non-finite only
     code = jnp.where(gains_finite, 0, NONFINITE_GAIN)

@@ -101,6 +101,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from tvsjax._errors import UserError
+from tvsjax._numerics import all_finite
 from tvsjax.allocation.problem import (
     FORCE_SCALE,
     TORQUE_SCALE,
@@ -481,8 +482,7 @@ def _ipm(qp: _QP, iterations: int, mu_min: float):
 
 def _safe(prob: SlipMinProblem):
     leaves = jax.tree_util.tree_leaves(prob)
-    fin = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves
-                             if jnp.issubdtype(x.dtype, jnp.inexact)]))
+    fin = all_finite(leaves)
     ok = fin & prob.valid_input
     dt = prob.base.lb.dtype
     benign = SlipMinProblem(

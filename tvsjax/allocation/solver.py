@@ -14,7 +14,7 @@ import numpy as np
 from jax import Array
 from jax.ad_checkpoint import checkpoint_name
 
-from tvsjax._numerics import first_index, sum4
+from tvsjax._numerics import all_finite, first_index, sum4
 from tvsjax.allocation.problem import (
     FORCE_SCALE,
     ORTHANT,
@@ -462,7 +462,7 @@ def _levels(s: _Scaled, relax_tol):
 
 def _safe_problem(prob: AllocationProblem):
     leaves = jax.tree_util.tree_leaves(prob)
-    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    ok = all_finite(leaves)
     benign = AllocationProblem(
         lb=jnp.zeros(4), ub=jnp.zeros(4), c_t2f=jnp.ones(4), direction=jnp.ones(()),
         a_eq=jnp.ones(4), b_eq=jnp.zeros(()), yaw_offset=jnp.zeros(()), p_coef=jnp.ones(4),
