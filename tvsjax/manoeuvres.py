@@ -178,6 +178,29 @@ def stack(manoeuvres: Sequence[Manoeuvre]) -> Manoeuvre:
 # --- evaluation inside the simulation ---------------------------------------------------------
 
 
+def _interp(x: Array, xp: Array, fp: Array) -> Array:
+    """`jnp.interp(x, xp, fp)` (constant beyond the ends), the same operations in the same
+    order, with the cell found by `searchsorted(..., method="compare_all")`: for the
+    `N_SPEED`-entry tables a vmapped batch then compiles to one elementwise comparison instead
+    of jnp.interp's binary-search `while` loop, which XLA's CPU backend runs as its own loop of
+    operations in every controller period (and again in each recomputed period of a
+    gradient). Bit for bit jnp.interp's values and derivatives (tests/test_manoeuvres.py).
+    Measured with `pedal_at` (docs/timings.md, session 24; one process, one device): the
+    forward loop in 0.91 of the time, the tuner's gradient in 0.97. The `N_STEER`-entry
+    steering table keeps jnp.interp: comparing against all 160 knots made both slower."""
+    x, xp, fp = jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp)
+    dt = jnp.result_type(x, xp, float)
+    x, xp, fp = x.astype(dt), xp.astype(dt), fp.astype(jnp.result_type(fp, float))
+    i = jnp.clip(jnp.searchsorted(xp, x, side="right", method="compare_all"), 1, xp.shape[0] - 1)
+    df = fp[i] - fp[i - 1]
+    dx = xp[i] - xp[i - 1]
+    delta = x - xp[i - 1]
+    dx0 = jnp.abs(dx) <= np.spacing(np.finfo(dt).eps)  # jnp.interp's guard for a zero step
+    f = jnp.where(dx0, fp[i - 1], fp[i - 1] + (delta / jnp.where(dx0, 1, dx)) * df)
+    f = jnp.where(x < xp[0], fp[0], f)
+    return jnp.where(x > xp[-1], fp[-1], f)
+
+
 def steer_at(m: Manoeuvre, t: Array) -> Array:
     """Profile steering-wheel angle [rad] at time t (linear interpolation)."""
     return jnp.interp(t, m.steer_t, m.steer_v)
@@ -185,12 +208,13 @@ def steer_at(m: Manoeuvre, t: Array) -> Array:
 
 def target_speed_at(m: Manoeuvre, t: Array) -> Array:
     """Driver's target speed [m/s] at time t (linear interpolation)."""
-    return jnp.interp(t, m.speed_t, m.speed_v)
+    return _interp(t, m.speed_t, m.speed_v)
 
 
 def pedal_at(m: Manoeuvre, t: Array) -> tuple[Array, Array]:
     """(pedal override value, weight) at time t, piecewise constant."""
-    idx = jnp.clip(jnp.searchsorted(m.pedal_t, t, side="right") - 1, 0, N_SPEED - 1)
+    cell = jnp.searchsorted(m.pedal_t, t, side="right", method="compare_all")  # see `_interp`
+    idx = jnp.clip(cell - 1, 0, N_SPEED - 1)
     w = jnp.where(t >= m.pedal_t[0], m.pedal_w[idx], 0.0)
     return m.pedal_v[idx], w
 
