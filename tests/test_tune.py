@@ -102,6 +102,8 @@ def test_step_compiles_once_and_improves(uninterrupted):
     # this worker built it) serves every training step and every held-out evaluation
     assert traces == 1
     assert res.summary["nonfinite_gradients"] == 0
+    # the first step's wall time (its compilation or cache load included) is part of the run's
+    assert 0 < res.summary["first_step_seconds"] <= res.summary["seconds"]
     hist = res.summary["history"]
     assert len(hist) == 4 and all(np.isfinite(h["loss"]) for h in hist)
     assert (out / "checkpoint.json").exists() and (out / "result.json").exists()

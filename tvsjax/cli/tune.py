@@ -104,9 +104,11 @@ def _run(args: argparse.Namespace) -> int:
           + " ".join(f"{100 * x:+.0f}%" for x in knots))
     verdict = res.summary["verdict"]
     s = res.summary
+    t1 = s.get("first_step_seconds")
+    first = "" if t1 is None else f", {t1:.0f} s of it the first step, compiling or loading it"
     print(
         f"tuned {', '.join(s['tuned_parameters'])} in {s['steps_run']} steps "
-        f"({s['seconds']:.0f} s); best step {s['best_step']}; "
+        f"({s['seconds']:.0f} s{first}); best step {s['best_step']}; "
         f"non-finite gradients: {s['nonfinite_gradients']}"
     )
     print(f"results in {args.out}: result.json, summary.json, loss_history.png, spline.png")

@@ -123,7 +123,7 @@ def run(spec: TuneSpec, out_dir, *, resume: bool = False, progress: bool = True,
 
     pbar = tqdm(total=tune["steps"], initial=step, disable=not progress, desc="tune",
                 dynamic_ncols=True)
-    calls = 0
+    calls, first_step_s = 0, None
     while not done and step < tune["steps"]:
         if max_steps is not None and calls >= max_steps:
             break
@@ -132,13 +132,16 @@ def run(spec: TuneSpec, out_dir, *, resume: bool = False, progress: bool = True,
         if calls == 0:  # the first call compiles (or loads the cached program)
             msg = f"compiling the tuner step for batch {batch}…"
             (tqdm.write(msg, file=sys.stderr) if progress else print(msg, file=sys.stderr))
+        t_call = time.perf_counter()
         theta, opt_state, loss, _, finite = step_fn(
             theta, opt_state, _val.take(train.scenarios, idx), jnp.ones(batch),
             sharpness_at(tune, step), True)
         step += 1
-        calls += 1
         rec = {"step": step, "loss": _finite(loss), "sharpness": sharpness_at(tune, step - 1),
-               "nonfinite_grad": int(not bool(finite))}
+               "nonfinite_grad": int(not bool(finite))}  # _finite waits for the step
+        if calls == 0:
+            first_step_s = time.perf_counter() - t_call
+        calls += 1
         nonfinite += rec["nonfinite_grad"]
         if step % tune["eval_every"] == 0 or step == tune["steps"]:
             obj, _, _, _ = _val.evaluate(step_fn, theta, opt_state, held.scenarios, n_held, batch)
@@ -212,6 +215,9 @@ def run(spec: TuneSpec, out_dir, *, resume: bool = False, progress: bool = True,
     summary["tables"] = tables
     summary["verdict"] = verdict
     summary["seconds"] = time.perf_counter() - t_start
+    # this run's first step: the step program's compilation (or its load from the caches)
+    # included, the one number a user sees of the compile time
+    summary["first_step_seconds"] = first_step_s
     result = {
         "format": "tvsjax-tune-result",
         "version": 1,

@@ -67,8 +67,9 @@ def tune_report(d: Path, rep: Report) -> None:
     rep.add(Heading(2, "Provenance"))
     prov = result.get("provenance", {})
     rows = [[k, fmt(v) if not isinstance(v, str) else v] for k, v in prov.items()]
-    for k in ("steps_run", "best_step", "nonfinite_gradients", "seconds", "job_hash"):
-        if k in summary:
+    for k in ("steps_run", "best_step", "nonfinite_gradients", "seconds", "first_step_seconds",
+              "job_hash"):
+        if summary.get(k) is not None:
             rows.append([k, fmt(summary[k]) if not isinstance(summary[k], str) else summary[k]])
     if "tuned_parameters" in summary:
         rows.append(["tuned parameters", ", ".join(summary["tuned_parameters"])])
