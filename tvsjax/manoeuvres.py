@@ -185,9 +185,10 @@ def _interp(x: Array, xp: Array, fp: Array) -> Array:
     of jnp.interp's binary-search `while` loop, which XLA's CPU backend runs as its own loop of
     operations in every controller period (and again in each recomputed period of a
     gradient). Bit for bit jnp.interp's values and derivatives (tests/test_manoeuvres.py).
-    Measured with `pedal_at` (docs/timings.md, session 24; one process, one device): the
-    forward loop in 0.91 of the time, the tuner's gradient in 0.97. The `N_STEER`-entry
-    steering table keeps jnp.interp: comparing against all 160 knots made both slower."""
+    Measured with `pedal_at`'s search changed too (docs/timings.md, session 24; one process,
+    one device): the forward loop in 0.91 of the time, the tuner's gradient in 0.97. The
+    `N_STEER`-entry steering table keeps jnp.interp: comparing against all 160 knots, or an
+    unrolled search, was no faster."""
     x, xp, fp = jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp)
     dt = jnp.result_type(x, xp, float)
     x, xp, fp = x.astype(dt), xp.astype(dt), fp.astype(jnp.result_type(fp, float))
