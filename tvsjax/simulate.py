@@ -219,10 +219,6 @@ class _Carry(eqx.Module):
     flags: Array
 
 
-def _finite_tree(tree) -> Array:
-    return all_finite(tree)
-
-
 def _n_steps(config: SimConfig, period: float) -> int:
     return max(1, int(round(config.duration / period)))
 
@@ -288,7 +284,7 @@ def actuate(pp: PlantParams, ps: _dyn.PlantState, cmd: _drv.DriverCommand, hist,
 
 def keep_finite(new: _dyn.PlantState, old: _dyn.PlantState):
     """(state, ok): `new` if all its leaves are finite, else `old` (stage 5: NaN guard)."""
-    ok = _finite_tree(new)
+    ok = all_finite(new)
     return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old), ok
 
 

@@ -25,13 +25,12 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
 from tvsjax import params as _params
-from tvsjax._numerics import all_finite as _all_finite
+from tvsjax._numerics import all_finite
 
 NONFINITE_GAIN = 1
 NONFINITE = 2
@@ -129,22 +128,16 @@ def _in_range(name: str, x: Array) -> Array:
     return jnp.all(ok)
 
 
-def _float_leaves(tree) -> list[Array]:
-    return [
-        x for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
-    ]
-
-
 def invalid_code(scenario) -> Array:
     """Bit set (int32, shape ()) of what is wrong with ONE scenario; 0 = valid (module
     docstring). Pure, traceable: use under jit and vmap."""
-    gains_finite = _all_finite([_params.get(scenario, n) for n in GAINS])
-    all_finite = _all_finite([x for g in _GROUPS for x in _float_leaves(getattr(scenario, g))])
+    gains_finite = all_finite([_params.get(scenario, n) for n in GAINS])
+    finite = all_finite([getattr(scenario, g) for g in _GROUPS])  # every float leaf
     in_range = jnp.all(jnp.stack([_in_range(n, _params.get(scenario, n)) for n in RANGES]))
     # a NaN is not "in range" either; report it as non-finite only
     code = jnp.where(gains_finite, 0, NONFINITE_GAIN)
-    code = code | jnp.where(all_finite, 0, NONFINITE)
-    code = code | jnp.where(in_range | ~all_finite, 0, OUT_OF_RANGE)
+    code = code | jnp.where(finite, 0, NONFINITE)
+    code = code | jnp.where(in_range | ~finite, 0, OUT_OF_RANGE)
     return jnp.asarray(code, dtype=jnp.int32)
 
 
