@@ -6,7 +6,8 @@ The bounds are the module docstring's: within 1.5e-7 for sin and cos (float32's 
 is 1.19e-7, so about one unit there), 3e-7 for atan2's angle in [−π, π] (the spacing at π is
 2.4e-7). Derivatives must be the exact ones (cos, −sin; (x·dy − y·dx)/(x² + y²)), and float64
 inputs must take the library's functions bit for bit. `all_finite` is checked against its
-definition, the per-leaf `np.isfinite(...).all()`.
+definition, the per-leaf `np.isfinite(...).all()`, and `depends_on` against the values, types
+and derivatives of the tree it is given.
 """
 
 from __future__ import annotations
@@ -147,3 +148,49 @@ def test_all_finite_is_the_per_leaf_test_over_every_inexact_leaf():
     batch = jnp.stack([jnp.arange(4.0), jnp.array([0.0, np.nan, 1.0, 2.0]), jnp.zeros(4)])
     flags = jax.vmap(lambda row: all_finite({"row": row, "c": jnp.float32(2.0)}))(batch)
     np.testing.assert_array_equal(np.asarray(flags), [True, False, True])
+
+
+def test_depends_on_keeps_values_types_and_derivatives():
+    """`depends_on` (the closed loop's initial carry): every value bit for bit (−0.0 and NaN
+    included), every leaf's shape, dtype and weak type unchanged, integer, boolean and weakly
+    typed leaves untouched; `source`'s tangent (here NaN) reaches the tied leaves as exact
+    zeros (the select is on a constant), and a gradient through a scan whose initial carry is
+    tied is the untied one, bit for bit. That the tie ends `lax.scan`'s fixed points at their
+    first pass is checked on the closed loop (tests/test_simulate.py)."""
+    from tvsjax._numerics import depends_on
+
+    tree = {"f": jnp.array([0.0, -0.0, np.nan, 1.5], jnp.float32), "s": jnp.float32(-0.0),
+            "i": jnp.array([1, 2], jnp.int32), "b": jnp.array(True), "w": jnp.asarray(2.0),
+            "n": np.zeros(3, np.float32)}
+    source = {"p": jnp.float32(3.0), "v": jnp.arange(3.0), "k": jnp.int32(7)}
+    out = jax.jit(depends_on)(tree, source)
+    for key in tree:
+        a, b = np.asarray(tree[key]), np.asarray(out[key])
+        assert a.dtype == b.dtype and a.shape == b.shape, key
+        assert np.array_equal(a, b, equal_nan=True) and np.array_equal(np.signbit(a),
+                                                                       np.signbit(b)), key
+    eager = depends_on(tree, source)
+    assert eager["w"] is tree["w"] and eager["i"] is tree["i"] and eager["b"] is tree["b"]
+    assert jax.typeof(out["f"]).weak_type is False and jax.typeof(out["w"]).weak_type is True
+
+    # forward mode: a NaN tangent of the source gives the tied leaves exactly zero tangents
+    def tied(p):
+        return depends_on(tree, {"p": p})
+
+    _, dot = jax.jvp(tied, (jnp.float32(3.0),), (jnp.float32(np.nan),))
+    np.testing.assert_array_equal(np.asarray(dot["f"]), np.zeros(4, np.float32))
+    np.testing.assert_array_equal(np.asarray(dot["n"]), np.zeros(3, np.float32))
+
+    # reverse mode through a scan whose carry starts constant: the gradient of the untied loop
+    def loop(p, tie):
+        c0 = (jnp.zeros(()), jnp.ones(()))
+        if tie:
+            c0 = depends_on(c0, {"p": p})
+
+        def body(c, _):
+            return (c[0] + p * c[1], c[1] * jnp.cos(c[0])), None
+
+        return jnp.sum(jnp.stack(jax.lax.scan(body, c0, None, length=5)[0]))
+
+    g_plain, g_tied = (jax.grad(loop)(jnp.float32(0.7), tie) for tie in (False, True))
+    assert g_plain == g_tied and np.isfinite(g_plain) and g_plain != 0

@@ -230,6 +230,43 @@ def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
     assert sim.stores_substeps(sim.SimConfig(chunk=64, save_substeps=False)) is False
 
 
+def test_the_period_is_batched_and_linearised_once(monkeypatch):
+    """`lax.scan`'s batching and linearisation rules find which carries are batched or have
+    non-zero tangents by a fixed point, re-batching or re-linearising the whole period each time
+    the set grows; the closed loop's initial carry is made dependent on the scenario
+    (`_numerics.depends_on`), so each fixed point ends at its first pass. Counted in the traced
+    gradient of a batched loss, as the tuner differentiates it (no compile): with the initial
+    carry as it was before (constant zeros for most states), this trace batched the period
+    twice and linearised it three times (docs/timings.md, session 25)."""
+    from jax._src.interpreters import ad, batching
+
+    def is_period(closed):
+        eqns = closed.jaxpr.eqns
+        return len(eqns) == 1 and eqns[0].params.get("policy") in (sim.SAVE_SUBSTEPS,
+                                                                    sim.SAVE_ORTHANT)
+
+    calls = {"batch": 0, "linearize": 0}
+
+    def counting(name, fn):
+        def wrapper(closed, *args, **kwargs):
+            calls[name] += is_period(closed)
+            return fn(closed, *args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counting("batch", batching.batch_jaxpr))
+    monkeypatch.setattr(ad, "linearize_jaxpr", counting("linearize", ad.linearize_jaxpr))
+    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
+    scs = sim.stack_scenarios([sim.Scenario.default(m)] * 2)
+    cfg = sim.SimConfig(duration=0.03)  # the trace's size does not depend on the duration
+
+    def loss(gain):
+        scs_g = params.set(scs, "controller.p_gain", gain * jnp.ones(2))
+        return jnp.sum(jax.vmap(lambda sc: sim.simulate(sc, cfg).kpis["yaw_rms"])(scs_g))
+
+    jax.make_jaxpr(jax.grad(loss))(0.5)
+    assert calls == {"batch": 1, "linearize": 1}
+
+
 @pytest.mark.slow
 def test_save_substeps_gives_the_same_gradient(x64):
     """The stored substeps are the values the recomputation would produce: forward values are

@@ -4,7 +4,8 @@ Each function is finite, with finite gradients, at the points where the naive fo
 0/0 or has an infinite derivative (zero speed, zero load, zero slip). They use the
 "double-where" pattern: the unsafe operation only ever sees a safe argument, so its derivative
 in the branch that is *not* selected cannot poison the gradient with NaN. `sum4` and the
-trigonometry below are here for speed, not safety (their docstrings).
+trigonometry below are here for speed, not safety (their docstrings); `depends_on`, for the
+time JAX takes to trace a closed loop's derivative.
 
 **Trigonometry** (`sincos`, `tan`, `sin_within_half_pi`, `atan2`): float32 by polynomials that
 XLA's CPU backend vectorises, the library's functions in other dtypes. *Why by hand:* XLA's CPU
@@ -116,6 +117,43 @@ def all_finite(tree) -> Array:
     if not leaves:
         return jnp.asarray(True)
     return jnp.all(jnp.isfinite(jnp.concatenate(leaves)))
+
+
+def depends_on(tree, source):
+    """`tree` with its values unchanged, bit for bit, each strongly typed inexact leaf made
+    formally dependent on every inexact leaf of `source`: `lax.select(True, leaf, b)` with `b`
+    a broadcast of the sum of `source`'s leaves' first elements. Integer, boolean and weakly
+    typed leaves are returned as they are (a select would change a weak type).
+
+    For the initial carry of a `lax.scan` whose body makes every carry depend on `source` within
+    a few iterations (the closed loop's vehicle, controller and driver states, `simulate`).
+    JAX finds which carries of a scan have non-zero tangents (`jvp`, `grad`) or are batched
+    (`vmap`) by a fixed point over the WHOLE body: it linearises or batches the body again each
+    time the set grows. Carries that start as constants (zeros) while the body's outputs depend
+    on the differentiated or batched inputs made it run the closed loop's period through
+    linearisation 3-4 times and through batching twice (docs/timings.md, session 25). With the
+    carries dependent from the start, each fixed point ends at its first pass.
+
+    No cost in the compiled program: the derivative of the select with respect to `b` is a
+    select of zeros, and XLA folds a select on a constant (the tuner step's optimised HLO is
+    the same, instruction for instruction). The carries' tangents, cotangents and batching are
+    the ones the fixed point would reach, plus those of carries that the body never makes
+    dependent (the closed loop's `ctrl.w` and `drv.path_s` in a sine steer with the mass
+    differentiated): their tangents are zeros that XLA removes with the select."""
+    src = [jnp.ravel(x)[:1] for x in jax.tree.leaves(source)
+           if jnp.issubdtype(jnp.result_type(x), jnp.inexact) and np.size(x) > 0]
+    if not src:
+        return tree
+    anchor = jnp.sum(jnp.real(jnp.concatenate(src)))
+
+    def tie(x):
+        if isinstance(x, np.ndarray | np.generic):
+            x = jnp.asarray(x)
+        if not isinstance(x, jax.Array) or x.weak_type or not jnp.issubdtype(x.dtype, jnp.inexact):
+            return x
+        return jax.lax.select(True, x, jnp.broadcast_to(anchor.astype(x.dtype), x.shape))
+
+    return jax.tree.map(tie, tree)
 
 
 def sum4(x: ArrayLike) -> Array:

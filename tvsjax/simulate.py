@@ -62,7 +62,7 @@ from tvsjax import kpis as _kpis
 from tvsjax import surface as _surface
 from tvsjax import tire as _tire
 from tvsjax import validity as _validity
-from tvsjax._numerics import all_finite, safe_norm
+from tvsjax._numerics import all_finite, depends_on, safe_norm
 from tvsjax.allocation.slipmin import SlipMinConfig
 from tvsjax.allocator import ORTHANT, AllocationProblem, AllocatorConfig, AllocStatus
 from tvsjax.controller import Allocation, ControllerParams
@@ -378,6 +378,9 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimResult:
         distance=jnp.zeros(()),
         flags=jnp.where(invalid0, int(Status.INVALID_INPUT), 0).astype(jnp.int32),
     )
+    # every float carry dependent on the scenario from the start: `lax.scan`'s fixed points
+    # over non-zero tangents and batched carries then end at their first pass (`depends_on`)
+    carry0 = depends_on(carry0, scenario)
 
     def period_step(carry: _Carry, k):
         t = k * period
