@@ -121,12 +121,14 @@ def all_finite(tree) -> Array:
 
 def depends_on(tree, source):
     """`tree` with its values unchanged, bit for bit, each strongly typed inexact leaf made
-    formally dependent on every inexact leaf of `source`: `lax.select(True, leaf, b)` with `b`
-    a broadcast of the sum of `source`'s leaves' first elements. Integer, boolean and weakly
-    typed leaves are returned as they are (a select would change a weak type).
+    formally dependent on every leaf of `source`: `lax.select(True, leaf, b)` with `b` a
+    broadcast of the sum of `source`'s leaves' first elements (as float32; integer and boolean
+    leaves of `source` carry no tangent but do carry a batch axis). Integer, boolean and weakly
+    typed leaves of `tree` are returned as they are (a select would change a weak type).
 
     For the initial carry of a `lax.scan` whose body makes every carry depend on `source` within
-    a few iterations (the closed loop's vehicle, controller and driver states, `simulate`).
+    a few iterations (the closed loops' vehicle, controller and driver states: `simulate`,
+    `traction.loop`, `estimation.adaptive`).
     JAX finds which carries of a scan have non-zero tangents (`jvp`, `grad`) or are batched
     (`vmap`) by a fixed point over the WHOLE body: it linearises or batches the body again each
     time the set grows. Carries that start as constants (zeros) while the body's outputs depend
@@ -139,12 +141,13 @@ def depends_on(tree, source):
     the same, instruction for instruction). The carries' tangents, cotangents and batching are
     the ones the fixed point would reach, plus those of carries that the body never makes
     dependent (the closed loop's `ctrl.w` and `drv.path_s` in a sine steer with the mass
-    differentiated): their tangents are zeros that XLA removes with the select."""
-    src = [jnp.ravel(x)[:1] for x in jax.tree.leaves(source)
-           if jnp.issubdtype(jnp.result_type(x), jnp.inexact) and np.size(x) > 0]
+    differentiated): their tangents are zeros, and in the tuner step XLA removed them with the
+    select."""
+    src = [jnp.real(jnp.ravel(jnp.asarray(x))[:1]).astype(jnp.float32)
+           for x in jax.tree.leaves(source) if np.size(x) > 0]
     if not src:
         return tree
-    anchor = jnp.sum(jnp.real(jnp.concatenate(src)))
+    anchor = jnp.sum(jnp.concatenate(src))
 
     def tie(x):
         if isinstance(x, np.ndarray | np.generic):

@@ -34,7 +34,7 @@ from tvsjax import controller as _ctl
 from tvsjax import driver as _drv
 from tvsjax import dynamics as _dyn
 from tvsjax import steering as _steering
-from tvsjax._numerics import safe_norm
+from tvsjax._numerics import depends_on, safe_norm
 from tvsjax.estimation import friction as _fr
 from tvsjax.simulate import SPIN_BETA, SPIN_YAW, Scenario
 
@@ -96,6 +96,8 @@ def simulate(
         est=_fr.init(est_params),
         mu=jnp.where(mode == 0, fixed_scale, est_params.mu_prior).astype(float),
     )
+    # scan's fixed points end at their first pass (`_numerics.depends_on`)
+    carry0 = depends_on(carry0, (scenario, est_params, mode, fixed_scale))
 
     def body(c: _Carry, k):
         t = k * period

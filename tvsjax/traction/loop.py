@@ -38,7 +38,7 @@ from tvsjax import controller as _ctl
 from tvsjax import driver as _drv
 from tvsjax import dynamics as _dyn
 from tvsjax import tire as _tire
-from tvsjax._numerics import safe_norm
+from tvsjax._numerics import depends_on, safe_norm
 from tvsjax.allocation import slipmin as _sm
 from tvsjax.controller import ControllerParams
 from tvsjax.driver import DriverParams
@@ -156,6 +156,7 @@ def run_loop(sc: LoopScenario, duration: float,
     plant0 = _dyn.PlantState.initial(man.v0, params=pp0)
     carry0 = (plant0, _ctl.ControllerState.initial(), _drv.DriverState.initial(),
               TractionState.initial(man.v0), jnp.zeros(4), jnp.zeros(()))
+    carry0 = depends_on(carry0, sc)  # scan's fixed points end at once (`_numerics.depends_on`)
     f_full = jnp.sum(cp.c_t2f * cp.t_max)
 
     def body(carry, k):
