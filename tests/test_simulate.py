@@ -6,6 +6,8 @@ few module-level fixtures and several tests read the same results.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -186,6 +188,51 @@ def _scans(jaxpr, length):
     return count
 
 
+@functools.cache
+def _traced_gradient(save_substeps):
+    """(jaxpr, fixed-point passes) of the gradient of a batched closed-loop loss with
+    `SimConfig(save_substeps=...)`, as the tuner differentiates one: the sum over two vmapped
+    sine steers with the loss-aware power row (`ControllerParams.preset("tvsjax")`), with
+    respect to the mass, traced only (no compile; ~8 s each, so the tests below share them).
+    The passes count the calls of JAX's `batch_jaxpr` and `linearize_jaxpr` on the period
+    body (`lax.scan`'s batching and linearisation fixed points)."""
+    from jax._src.interpreters import ad, batching
+
+    from tvsjax.controller import ControllerParams
+
+    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
+    sc = eqx.tree_at(lambda s: s.controller, sim.Scenario.default(m),
+                     ControllerParams.preset("tvsjax"))
+    scs = sim.stack_scenarios([sc, sc])
+    cfg = sim.SimConfig(duration=0.06, save_substeps=save_substeps)  # the trace's size is the same
+
+    def loss(mass):
+        one = jax.vmap(lambda s: sim.simulate(s, cfg).kpis["yaw_rms"])
+        return jnp.sum(one(params.set(scs, "plant.mass", mass * jnp.ones(2))))
+
+    def is_period(closed):
+        eqns = closed.jaxpr.eqns
+        return len(eqns) == 1 and eqns[0].params.get("policy") in (sim.SAVE_SUBSTEPS,
+                                                                    sim.SAVE_ORTHANT)
+
+    passes = {"batch": 0, "linearize": 0}
+
+    def counting(name, fn):
+        def wrapper(closed, *args, **kwargs):
+            passes[name] += is_period(closed)
+            return fn(closed, *args, **kwargs)
+        return wrapper
+
+    originals = batching.batch_jaxpr, ad.linearize_jaxpr
+    batching.batch_jaxpr = counting("batch", originals[0])
+    ad.linearize_jaxpr = counting("linearize", originals[1])
+    try:
+        jaxpr = jax.make_jaxpr(jax.grad(loss))(296.0).jaxpr
+    finally:
+        batching.batch_jaxpr, ad.linearize_jaxpr = originals
+    return jaxpr, passes
+
+
 def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
     """`SimConfig.save_substeps` (simulate module docstring, Reverse-mode memory): the gradient
     runs each period's substep chain once forward and once transposed; without it the period's
@@ -196,27 +243,17 @@ def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
     regression such as an unnamed output of the substep scan brings the third chain back
     without changing any value."""
     from tvsjax.allocation.solver import _MU_ITERATIONS
-    from tvsjax.controller import ControllerParams
 
-    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
-    sc = eqx.tree_at(lambda s: s.controller, sim.Scenario.default(m),
-                     ControllerParams.preset("tvsjax"))  # the loss-aware power row
-    n_sub = int(sc.plant.n_substeps)
+    n_sub = int(sim.Scenario.default(man.acceleration()).plant.n_substeps)
 
     def chains(save):
-        cfg = sim.SimConfig(duration=0.06, save_substeps=save)  # the trace's size is the same
-
-        def loss(mass):
-            return sim.simulate(params.set(sc, "plant.mass", mass), cfg).kpis["yaw_rms"]
-
-        jaxpr = jax.make_jaxpr(jax.grad(loss))(296.0).jaxpr
+        jaxpr, _ = _traced_gradient(save)
         return _scans(jaxpr, n_sub), _scans(jaxpr, _MU_ITERATIONS)
 
     # automatic (the default): stored wherever batches run in chunks, which bound the memory
     # (`simulate.stores_substeps`): CPU devices unless the chunking is switched off. The
     # policy is chosen by `stores_substeps` alone, so where the automatic choice is "stored"
-    # its trace is the explicit True's, which is then not traced a second time (each trace of
-    # this gradient takes ~12 s of the suite)
+    # its trace is the explicit True's, which is then not traced a second time
     chunked = jax.local_devices()[0].platform == "cpu"
     assert sim.stores_substeps(sim.SimConfig()) is chunked
     assert sim.stores_substeps(sim.SimConfig(save_substeps=True)) is True
@@ -230,41 +267,16 @@ def test_save_substeps_leaves_the_plant_out_of_the_recomputed_period():
     assert sim.stores_substeps(sim.SimConfig(chunk=64, save_substeps=False)) is False
 
 
-def test_the_period_is_batched_and_linearised_once(monkeypatch):
+def test_the_period_is_batched_and_linearised_once():
     """`lax.scan`'s batching and linearisation rules find which carries are batched or have
     non-zero tangents by a fixed point, re-batching or re-linearising the whole period each time
     the set grows; the closed loop's initial carry is made dependent on the scenario
-    (`_numerics.depends_on`), so each fixed point ends at its first pass. Counted in the traced
-    gradient of a batched loss, as the tuner differentiates it (no compile): with the initial
-    carry as it was before (constant zeros for most states), this trace batched the period
-    twice and linearised it three times (docs/timings.md, session 25)."""
-    from jax._src.interpreters import ad, batching
-
-    def is_period(closed):
-        eqns = closed.jaxpr.eqns
-        return len(eqns) == 1 and eqns[0].params.get("policy") in (sim.SAVE_SUBSTEPS,
-                                                                    sim.SAVE_ORTHANT)
-
-    calls = {"batch": 0, "linearize": 0}
-
-    def counting(name, fn):
-        def wrapper(closed, *args, **kwargs):
-            calls[name] += is_period(closed)
-            return fn(closed, *args, **kwargs)
-        return wrapper
-
-    monkeypatch.setattr(batching, "batch_jaxpr", counting("batch", batching.batch_jaxpr))
-    monkeypatch.setattr(ad, "linearize_jaxpr", counting("linearize", ad.linearize_jaxpr))
-    m = man.sine_steer(10.0, steer_deg=20.0, freq=1.0, cycles=1, t_start=0.2, duration=1.0)
-    scs = sim.stack_scenarios([sim.Scenario.default(m)] * 2)
-    cfg = sim.SimConfig(duration=0.03)  # the trace's size does not depend on the duration
-
-    def loss(gain):
-        scs_g = params.set(scs, "controller.p_gain", gain * jnp.ones(2))
-        return jnp.sum(jax.vmap(lambda sc: sim.simulate(sc, cfg).kpis["yaw_rms"])(scs_g))
-
-    jax.make_jaxpr(jax.grad(loss))(0.5)
-    assert calls == {"batch": 1, "linearize": 1}
+    (`_numerics.depends_on`), so each fixed point ends at its first pass. Counted in the
+    traced gradient of a batched loss (`_traced_gradient`, either policy): with the initial
+    carry as it was before (constant zeros for most states), such a trace batched the period
+    twice and linearised it four times (docs/timings.md, session 25)."""
+    for save in (None, False):
+        assert _traced_gradient(save)[1] == {"batch": 1, "linearize": 1}, save
 
 
 @pytest.mark.slow
