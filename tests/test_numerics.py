@@ -153,7 +153,8 @@ def test_all_finite_is_the_per_leaf_test_over_every_inexact_leaf():
 def test_depends_on_keeps_values_types_and_derivatives():
     """`depends_on` (the closed loop's initial carry): every value bit for bit (−0.0 and NaN
     included), every leaf's shape, dtype and weak type unchanged, integer, boolean and weakly
-    typed leaves untouched; `source`'s tangent (here NaN) reaches the tied leaves as exact
+    typed leaves untouched, a PRNG key and an empty leaf of `source` skipped; `source`'s
+    tangent (here NaN) reaches the tied leaves as exact
     zeros (the select is on a constant), and a gradient through a scan whose initial carry is
     tied is the untied one, bit for bit. That the tie ends `lax.scan`'s fixed points at their
     first pass is checked on the closed loop (tests/test_simulate.py)."""
@@ -162,7 +163,8 @@ def test_depends_on_keeps_values_types_and_derivatives():
     tree = {"f": jnp.array([0.0, -0.0, np.nan, 1.5], jnp.float32), "s": jnp.float32(-0.0),
             "i": jnp.array([1, 2], jnp.int32), "b": jnp.array(True), "w": jnp.asarray(2.0),
             "n": np.zeros(3, np.float32)}
-    source = {"p": jnp.float32(3.0), "v": jnp.arange(3.0), "k": jnp.int32(7)}
+    source = {"p": jnp.float32(3.0), "v": jnp.arange(3.0), "k": jnp.int32(7),
+              "key": jax.random.key(0), "e": jnp.zeros((0,))}  # a PRNG key and an empty leaf
     out = jax.jit(depends_on)(tree, source)
     for key in tree:
         a, b = np.asarray(tree[key]), np.asarray(out[key])

@@ -119,12 +119,21 @@ def all_finite(tree) -> Array:
     return jnp.all(jnp.isfinite(jnp.concatenate(leaves)))
 
 
+def _numeric(x) -> bool:
+    """An array or scalar of a number or boolean dtype (not a PRNG key array, not an object)."""
+    if not isinstance(x, jax.Array | np.ndarray | np.generic | bool | int | float | complex):
+        return False
+    dtype = jnp.result_type(x)
+    return bool(jnp.issubdtype(dtype, jnp.number) or jnp.issubdtype(dtype, jnp.bool_))
+
+
 def depends_on(tree, source):
     """`tree` with its values unchanged, bit for bit, each strongly typed inexact leaf made
     formally dependent on every leaf of `source`: `lax.select(True, leaf, b)` with `b` a
     broadcast of the sum of `source`'s leaves' first elements (as float32; integer and boolean
-    leaves of `source` carry no tangent but do carry a batch axis). Integer, boolean and weakly
-    typed leaves of `tree` are returned as they are (a select would change a weak type).
+    leaves of `source` carry no tangent but do carry a batch axis; other leaves, such as PRNG
+    keys, are not used). Integer, boolean and weakly typed leaves of `tree` are returned as they
+    are (a select would change a weak type).
 
     For the initial carry of a `lax.scan` whose body makes every carry depend on `source` within
     a few iterations (the closed loops' vehicle, controller and driver states: `simulate`,
@@ -144,7 +153,7 @@ def depends_on(tree, source):
     differentiated): their tangents are zeros, and in the tuner step XLA removed them with the
     select."""
     src = [jnp.real(jnp.ravel(jnp.asarray(x))[:1]).astype(jnp.float32)
-           for x in jax.tree.leaves(source) if np.size(x) > 0]
+           for x in jax.tree.leaves(source) if _numeric(x) and np.size(x) > 0]
     if not src:
         return tree
     anchor = jnp.sum(jnp.concatenate(src))
