@@ -155,8 +155,9 @@ def test_depends_on_keeps_values_types_and_derivatives():
     included), every leaf's shape, dtype and weak type unchanged, integer, boolean and weakly
     typed leaves untouched, a PRNG key and an empty leaf of `source` skipped; `source`'s
     tangent (here NaN) reaches the tied leaves as exact zeros (the select is on a constant),
-    and a gradient through a scan whose initial carry is tied is the untied one, bit for bit. That the tie ends `lax.scan`'s fixed points at their
-    first pass is checked on the closed loop (tests/test_simulate.py)."""
+    and a gradient through a scan whose initial carry is tied is the untied one, bit for bit.
+    That the tie ends `lax.scan`'s fixed points at their first pass is checked on the closed
+    loop (tests/test_simulate.py)."""
     from tvsjax._numerics import depends_on
 
     tree = {"f": jnp.array([0.0, -0.0, np.nan, 1.5], jnp.float32), "s": jnp.float32(-0.0),
