@@ -36,7 +36,7 @@ from tvsjax import dynamics as _dyn
 from tvsjax import steering as _steering
 from tvsjax._numerics import depends_on, safe_norm
 from tvsjax.estimation import friction as _fr
-from tvsjax.simulate import SPIN_BETA, SPIN_YAW, Scenario
+from tvsjax.simulate import SPIN_BETA, SPIN_YAW, Scenario, keep_finite
 
 
 def adapt_controller(cp: _ctl.ControllerParams, mu_scale: Array) -> _ctl.ControllerParams:
@@ -111,8 +111,7 @@ def simulate(
                              allocation=allocation)  # fmt: skip
         inp = _dyn.PlantInput(steer=cmd.steer_wheel, torque=cout.torque, brake=cmd.brake_pressure)
         ps_new, pout = _dyn.step(pp, ps, inp, period)
-        ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(ps_new)]))
-        ps_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), ps_new, ps)
+        ps_new, ok = keep_finite(ps_new, ps)  # simulate's NaN guard (stage 5)
         delta = 0.5 * (pout.steer[0] + pout.steer[1])
         # yaw moment of the commanded drive forces per unit mass (the controller's own model,
         # TVS_SPEC 7): the estimator must not read it as a lateral-force difference

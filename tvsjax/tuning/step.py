@@ -53,6 +53,7 @@ from tvsjax import _programs
 from tvsjax import devices as _devices
 from tvsjax import params as _params
 from tvsjax import simulate as _sim
+from tvsjax._numerics import all_finite
 from tvsjax.controller import ControllerParams
 from tvsjax.tuning import objective as _obj
 
@@ -252,7 +253,7 @@ def _step_impl(theta, opt_state, scenarios, weights, sharpness, update, sim_conf
     opt = make_optimizer(dict(tune_items))
     (loss, aux), grad = _loss_and_grad(theta, scenarios, weights, sharpness, sim_config,
                                        objective, robust)
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grad)]))
+    finite = all_finite(grad)
     updates, new_state = opt.update(grad, opt_state, theta)
     new_theta = optax.apply_updates(theta, updates)
     keep = lambda new, old: jnp.where(update, new, old)  # noqa: E731
