@@ -146,12 +146,13 @@ def depends_on(tree, source):
     carries dependent from the start, each fixed point ends at its first pass.
 
     No cost in the compiled program: the derivative of the select with respect to `b` is a
-    select of zeros, and XLA folds a select on a constant (the tuner step's optimised HLO is
-    the same, instruction for instruction). The carries' tangents, cotangents and batching are
-    the ones the fixed point would reach, plus those of carries that the body never makes
-    dependent (the closed loop's `ctrl.w` and `drv.path_s` in a sine steer with the mass
-    differentiated): their tangents are zeros, and in the tuner step XLA removed them with the
-    select."""
+    select of zeros, and XLA folds a select on a constant (the tuner step's and the forward
+    loop's optimised HLO are the same, instruction for instruction, but for one entry parameter
+    that jit no longer prunes: a scenario leaf only the anchor reads). The carries' tangents,
+    cotangents and batching are the ones the fixed point would reach, plus those of carries that
+    the body never makes dependent (the closed loop's `ctrl.w` and `drv.path_s` in a sine steer
+    with the mass differentiated): their tangents are zeros, and in the tuner step XLA removed
+    them with the select."""
     src = [jnp.real(jnp.ravel(jnp.asarray(x))[:1]).astype(jnp.float32)
            for x in jax.tree.leaves(source) if _numeric(x) and np.size(x) > 0]
     if not src:
