@@ -78,6 +78,50 @@ def test_round_trip_loads_instead_of_tracing(cache):
     assert TRACED["f"] == traced and _programs.STATS["loaded:test-f"] == loaded + 1
 
 
+@pytest.mark.parametrize("on", [True, False])
+def test_a_program_compiled_ahead_serves_the_next_call(on, tmp_path, monkeypatch):
+    """`jit(...).lower(*args).compile()` (the tuner step compiles two programs this way, in
+    parallel): the next call with such arguments compiles nothing and returns what
+    `filter_jit` returns; with the program cache on (an exported program) and off."""
+    monkeypatch.setattr(_programs, "_DIR", None)
+    monkeypatch.setattr(_programs, "_MEMO", {})
+    if on:
+        _programs.enable(tmp_path / "programs")
+    g = _programs.jit(f, "test-ahead")
+    x = args((5,))
+    lowered = g.lower(x, Cfg(3.0, 2))
+    if on:  # the exported program's output structure, before it is compiled
+        assert lowered.out_info["y"].shape == (5,) and lowered.out_info["n"] == 2
+    lowered.compile()
+    compiled = []
+
+    def count(event, duration, **kw):
+        compiled.append(event) if event.endswith("backend_compile_duration") else None
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        out = g(x, Cfg(3.0, 2))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    assert compiled == []
+    same(out, eqx.filter_jit(f)(x, Cfg(3.0, 2)))
+
+
+def test_signature_and_remember(monkeypatch):
+    monkeypatch.setattr(_programs, "_MEMO", {})
+    base = _programs.signature((args(), Cfg(2.0, 3)))
+    assert base == _programs.signature((args(), Cfg(2.0, 3))) and len(base) == 32
+    assert base != _programs.signature((args((4,)), Cfg(2.0, 3)))
+    assert base != _programs.signature((args(), Cfg(2.0, 4)))
+    built = []
+    for _ in range(2):
+        assert _programs.remember(base, lambda: built.append(1) or "ready") == "ready"
+    assert built == [1]  # once per key
+    _programs.clear_memo()  # forgotten like the loaded programs: prepared again
+    _programs.remember(base, lambda: built.append(1))
+    assert built == [1, 1]
+
+
 def test_key_separates_statics_shapes_and_names(cache):
     g, h = _programs.jit(f, "test-f"), _programs.jit(f, "test-h")
     base = _programs.program_key("test-f", (args(), Cfg(2.0, 3)))
@@ -197,13 +241,18 @@ KEY_SCRIPT = textwrap.dedent("""
     b = spec.tune["batch_size"]
     sc = V.take(job.scenarios, np.arange(b))
     a = devices.uncommitted((theta, opt.init(theta)))
-    print(_programs.program_key("tuner-step", (*a, sc, jnp.ones(b), jnp.asarray(0.0),
-          jnp.asarray(True), job.sim_config, objective, robust, items)))
+    fargs = (a[0], sc, jnp.ones(b), jnp.asarray(0.0), job.sim_config, objective, robust)
+    split = _programs.signature(fargs)  # the two-program step's keys (S.splits)
+    print(split, _programs.program_key("tuner-forward", (split, *fargs)),
+          _programs.program_key("tuner-step", (*a, sc, jnp.ones(b), jnp.asarray(0.0),
+                                jnp.asarray(True), job.sim_config, objective, robust, items)))
 """)
 
 
 def test_the_tuner_step_key_is_the_same_in_every_process():
-    # the key must not depend on addresses or hash seeds, or a warm start never finds its entry
+    # the keys must not depend on addresses or hash seeds, or a warm start never finds its
+    # entries: the one-program step's, and the two-program step's forward key and the
+    # signature its backward program is keyed by
     keys = set()
     for seed in ("1", "2"):
         out = subprocess.run([sys.executable, "-c", KEY_SCRIPT], capture_output=True, text=True,
@@ -211,4 +260,6 @@ def test_the_tuner_step_key_is_the_same_in_every_process():
                              cwd=Path(__file__).parent, timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
         keys.add(out.stdout.strip().splitlines()[-1])
-    assert len(keys) == 1 and len(keys.pop()) == 64
+    assert len(keys) == 1
+    split, forward, step = keys.pop().split()
+    assert (len(split), len(forward), len(step)) == (32, 64, 64)

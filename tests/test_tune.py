@@ -117,10 +117,12 @@ def test_a_warm_program_cache_skips_tracing(uninterrupted, tmp_path):
         pytest.skip("the program cache is off (TVSJAX_COMPILATION_CACHE or TVSJAX_PROGRAM_CACHE)")
     res_a, _, _ = uninterrupted
     _programs.clear_memo()
-    traces0, loaded0 = tune.TRACES["loss"], _programs.STATS["loaded:tuner-step"]
+    # the small job's step is two programs (tuning.step.splits), both loaded
+    loaded = lambda: [_programs.STATS[f"loaded:tuner-{p}"] for p in ("forward", "backward")]  # noqa: E731
+    traces0, loaded0 = tune.TRACES["loss"], loaded()
     res_b = tune.run(small_spec(), tmp_path, progress=False, validate=False)
     assert tune.TRACES["loss"] == traces0
-    assert _programs.STATS["loaded:tuner-step"] == loaded0 + 1
+    assert loaded() == [n + 1 for n in loaded0]
     for k in res_a.theta:
         np.testing.assert_array_equal(np.asarray(res_a.theta[k]), np.asarray(res_b.theta[k]))
     assert res_a.summary["history"] == res_b.summary["history"]
@@ -296,6 +298,71 @@ def test_gradient_by_chunk_composes_like_reverse_mode(cvar_weight, x64, monkeypa
     got, ref = _both_gradients(args)
     assert len(set(np.round(np.asarray(got[0][1]["objective"]), 9))) == 3
     _assert_same_gradient(spec, got, ref, rtol=1e-10)
+
+
+def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
+    """`make_step`'s step where `splits` holds (the mean loss, one chunk per device: the default
+    job) runs a forward program (the loss and the residuals of its reverse pass, `jax.vjp`) and
+    a backward program (the gradient and the optax update), prepared together at the first call
+    (`_compile_split`). Against the one-program step (`_step_impl`, reverse mode through the
+    whole loss) on the small job with unequal weights, the smoothness penalty and padding, the
+    closed loop replaced by the cheap surrogate above: the same loss, objectives, θ, optimiser
+    state and gradient (against `_loss_and_grad`) to float64 rounding (bound 1e-10); an
+    evaluation (`update` False) runs the forward program only and leaves θ as it is; and the
+    later calls compile nothing. The objective's spec (smoothness 0.5, CVaR level 0.4)
+    is this test's alone, so no other test's call shares these traced programs."""
+    spec, args = _gradient_case(0.0)
+    theta, sc, w, _, cfg, objective, robust = args
+    cfg = dataclasses.replace(cfg, chunk=None)  # one chunk per device: the split step
+    assert tstep.splits(sc, cfg, robust) and not tstep.splits(sc, args[4], robust)
+
+    def surrogate(scenario, config):
+        cp = scenario.controller
+        c = 1.0 + jnp.tanh(scenario.manoeuvre.v0 / 10.0 - 1.0)
+        x = sum(jnp.sum(jnp.sin(c * jnp.asarray(tstep._params.get(cp, n)))) for n in spec.names)
+        return types.SimpleNamespace(kpis={"x": x}, status=jnp.int32(0))
+
+    monkeypatch.setattr(tstep._sim, "simulate", surrogate)
+    monkeypatch.setattr(tstep._obj, "scenario_objective",
+                        lambda res, s, w: (res.kpis["x"] ** 2, {"x": res.kpis["x"]}))
+    opt, step = tstep.make_step(spec, cfg)
+    state = opt.init(theta)
+    items = tuple(sorted(spec.tune.items()))
+    one = jax.jit(lambda th, st, update: tstep._step_impl(th, st, sc, w, 2.0, update, cfg,
+                                                          objective, robust, items))
+    got, ref = step(theta, state, sc, w, 2.0, True), one(theta, state, True)
+    assert float(got[2]) == pytest.approx(float(ref[2]), rel=1e-12)
+    np.testing.assert_allclose(got[3]["objective"], ref[3]["objective"], rtol=1e-12)
+    assert bool(got[4]) and bool(ref[4])
+    for a, b in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(ref[:2]), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
+    # the gradient itself (the update clips it to `clip_norm`, which hides its scale)
+    sharp = jnp.asarray(2.0, float)
+    fargs = (theta, sc, w, sharp, cfg, objective, robust)
+    key = _programs.signature(fargs)
+    _, _, residuals = tstep._forward(key, *fargs)
+    grad = tstep._backward(key, residuals, theta, state, sc, w, sharp, cfg, objective, robust,
+                           items)[3]
+    (_, _), grad_ref = jax.jit(lambda th: tstep._loss_and_grad(th, *fargs[1:]))(theta)
+    for name in spec.names:
+        a, b = np.ravel(grad[name]), np.ravel(grad_ref[name])
+        assert np.linalg.norm(b) > 0 and np.linalg.norm(a - b) <= 1e-10 * np.linalg.norm(b)
+
+    compiled = []
+
+    def count(event, duration, **kw):
+        compiled.append(event) if event.endswith("backend_compile_duration") else None
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        again = step(theta, state, sc, w, 2.0, True)
+        held = step(theta, state, sc, w, 2.0, False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    assert compiled == []
+    assert float(again[2]) == float(got[2]) and float(held[2]) == float(got[2])
+    for a, b in zip(jax.tree.leaves(held[:2]), jax.tree.leaves((theta, state)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @pytest.mark.slow

@@ -49,7 +49,6 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import numpy as np
 
 PROGRAM_CACHE_ENV = "TVSJAX_PROGRAM_CACHE"
 """Environment variable: "0"/"off" keeps the program cache off where the entry point would
@@ -170,20 +169,23 @@ class _Program:
     """A loaded or freshly exported program: call it with the array leaves."""
 
     def __init__(self, exported, out_tree, out_static):
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        from tvsjax.devices import replicated
 
         self.out_tree, self.out_static = out_tree, out_static
         n = exported.nr_devices
         if n == 1:
             self._call = jax.jit(exported.call)
-        else:  # the program runs on a mesh of n devices (`tvsjax.devices`): replicated ends
-            mesh = Mesh(np.array(jax.local_devices()[:n]), ("programs",))
-            rep = NamedSharding(mesh, PartitionSpec())
+        else:  # the program runs on a mesh of n devices (`tvsjax.devices`): replicated ends,
+            # placed as `devices.replicated` places values (one placement, one compiled program)
+            rep = replicated(n)
             self._call = jax.jit(exported.call, in_shardings=[rep] * len(exported.in_avals),
                                  out_shardings=rep)
 
     def __call__(self, leaves):
-        out = self._call(*leaves)
+        return self.finish(self._call(*leaves))
+
+    def finish(self, out):
+        """The function's output from the program's output leaves."""
         return eqx.combine(jax.tree.unflatten(self.out_tree, out), self.out_static)
 
 
@@ -254,14 +256,18 @@ def _prune(folder: Path, name: str) -> None:
 
 def jit(fn: Callable, name: str) -> Callable:
     """`equinox.filter_jit(fn)` whose lowered program is kept in the program cache when it is
-    enabled (module docstring). `name` names the program's entries (letters, digits, "-")."""
+    enabled (module docstring). `name` names the program's entries (letters, digits, "-").
+
+    The returned function also has `lower(*args)`: the program for these arguments traced (or
+    loaded) and lowered; its `compile()` compiles it, and the next call with arguments of the
+    same shapes, types and placements runs that executable. XLA's compile releases the GIL, so
+    two programs can compile in threads while the caller goes on tracing (`tvsjax.tuning.step`)."""
     if not name or not all(c.isalnum() or c == "-" for c in name):
         raise ValueError(f"program name must be letters, digits and '-', got {name!r}")
     plain = eqx.filter_jit(fn)
 
-    def call(*args):
-        if _DIR is None:
-            return plain(*args)
+    def program_for(args):
+        """(the cached program or None for `filter_jit`, the array leaves)."""
         leaves, treedef, static = _split(args)
         static_leaves, static_def = jax.tree.flatten(static)
         try:
@@ -269,20 +275,73 @@ def jit(fn: Callable, name: str) -> Callable:
                         tuple(static_leaves), jax.config.jax_enable_x64)
             hash(memo_key)
         except TypeError:  # an unhashable static leaf: filter_jit raises its own error
-            return plain(*args)
+            return None, leaves
         program = _MEMO.get(memo_key)
         if program is None and memo_key not in _MEMO:
             program = _obtain(fn, name, args, leaves, treedef, static)
             _MEMO[memo_key] = program
         if program is None:
             STATS[f"fallback:{name}"] += 1
+        return program, leaves
+
+    def call(*args):
+        if _DIR is None:
             return plain(*args)
-        return program(leaves)
+        program, leaves = program_for(args)
+        return plain(*args) if program is None else program(leaves)
+
+    def lower(*args):
+        program = None if _DIR is None else program_for(args)[0]
+        return plain.lower(*args) if program is None else _Lowered(program, args)
 
     call.__wrapped__ = fn
     call.__name__ = getattr(fn, "__name__", name)
     call.__doc__ = fn.__doc__
+    call.lower = lower
     return call
+
+
+class _Lowered:
+    """A cached program lowered for one call (`jit(...).lower`)."""
+
+    def __init__(self, program: _Program, args: tuple):
+        self._program = program
+        self._lowered = program._call.lower(*_split(args)[0])
+
+    @property
+    def out_info(self):
+        """The output's structure, with `jax.ShapeDtypeStruct` array leaves."""
+        return self._program.finish(self._lowered.out_info)
+
+    def compile(self):
+        """Compile it (XLA's compile releases the GIL); the next call with such arguments runs
+        this executable."""
+        return self._lowered.compile()
+
+
+def remember(key: Any, build: Callable[[], Any]) -> Any:
+    """`build()` once per `key` in this process, forgotten with the loaded programs
+    (`clear_memo`): for callers that prepare programs of their own (the tuner step compiles its
+    two programs in parallel once per shape), so that a test's `clear_memo` prepares them again
+    like a new process."""
+    key = ("remember", key)
+    if key not in _MEMO:
+        _MEMO[key] = build()
+    return _MEMO[key]
+
+
+def signature(args: tuple) -> str:
+    """A short digest of the array shapes, dtypes and static values of `args` (as `jit` splits
+    them): equal for calls that run the same compiled program, in this process and the next
+    (static leaves are read by `repr`, as `program_key` reads them)."""
+    leaves, treedef, static = _split(args)
+    static_leaves, static_def = jax.tree.flatten(static)
+    h = hashlib.sha256()
+    for part in (str(treedef), repr([_aval(x) for x in leaves]), str(static_def),
+                 repr(static_leaves), str(jax.config.jax_enable_x64)):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()[:32]
 
 
 def _obtain(fn, name, args, leaves, treedef, static) -> _Program | None:

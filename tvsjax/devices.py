@@ -27,11 +27,11 @@ from typing import Any
 import equinox as eqx
 import jax
 import numpy as np
-from jax.sharding import Mesh
+from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 __all__ = ["AXIS", "batch_size", "map_reduce_sharded", "map_sharded", "n_shards", "pad_batch",
-           "uncommitted", "unpad", "vmap_sharded"]  # fmt: skip
+           "replicated", "uncommitted", "unpad", "vmap_sharded"]  # fmt: skip
 
 AXIS = "batch"
 """Name of the mesh axis a batch is split along."""
@@ -74,6 +74,12 @@ def pad_batch(tree: Any, multiple: int) -> tuple[Any, int]:
 
 def _mesh(shards: int) -> Mesh:
     return Mesh(np.array(jax.local_devices()[:shards]), (AXIS,))
+
+
+def replicated(shards: int) -> NamedSharding:
+    """The placement of a value held whole on each of the first `shards` local devices (the
+    devices `map_sharded` splits a batch over)."""
+    return NamedSharding(_mesh(shards), P())
 
 
 def vmap_sharded(fn: Callable, batch: Any, shards: int | None = None, chunk: int = 0) -> Any:

@@ -8,9 +8,10 @@ the held-out change per objective term.
 
 This module is the public face; the work is in `tvsjax.tuning`, one file per step of a job:
 `spec` (the TOML job and its validation), `objective` (the terms, their units, default weights
-and why; the reference vehicle; CVaR), `step` (θ transform, loss, ONE jitted step including the
-optax update), `checkpoint` (equinox leaves + append-only history), `validate` (whole-set
-evaluation, exact allocator), `report` (figures, knot movement) and `loop` (`run`).
+and why; the reference vehicle; CVaR), `step` (θ transform, loss, the compiled step including
+the optax update: one program, or a forward and a backward program), `checkpoint` (equinox
+leaves + append-only history), `validate` (whole-set evaluation, exact allocator), `report`
+(figures, knot movement) and `loop` (`run`).
 
 ## Tunable parameters (`[tune.params]`)
 

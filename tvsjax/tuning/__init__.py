@@ -2,7 +2,8 @@
 
 - `spec`: the job file (TOML) parsed and validated; defaults; groups of tuned parameters;
 - `objective`: the per-scenario objective against FIXED targets, and the robust aggregate;
-- `step`: the loss, its gradient and the optax update as ONE jitted step;
+- `step`: the loss, its gradient and the optax update as one compiled step (one program, or a
+  forward and a backward program compiled in parallel);
 - `checkpoint`: the run directory's checkpoint (equinox leaves + append-only history);
 - `validate`: evaluation of whole scenario sets, exact-allocator validation, tables;
 - `report`: figures and the knot/term summaries;

@@ -1,4 +1,4 @@
-r"""The tuned parameters, the loss and ONE jitted tuner step (loss, gradient, optax update).
+r"""The tuned parameters, the loss and the compiled tuner step (loss, gradient, optax update).
 
 **Transform:** every tuned value is $v = v_{PER}\,e^{\theta}$ elementwise, with the
 unconstrained θ starting at 0: positive quantities stay positive, negative polynomial
@@ -6,15 +6,27 @@ coefficients keep their sign, an Adam step is a relative change, and exported va
 the controller's own units. The optional smoothness penalty is $w\sum_i(\Delta^2\log r_i)^2$
 over the yaw-limit knots (`yaw_rmax` or `yaw_mu`).
 
-The step (`make_step`) is one `equinox.filter_jit` function of
-(θ, optimiser state, scenarios, weights, sharpness, update): simulate the minibatch with the
-smooth yaw saturation of sharpness n (`controller.saturate`; n = 0: hard clip), aggregate,
-differentiate, and apply the optax update inside the same compiled program (no eager update,
-no host sync per leaf); with `update = 0` it only evaluates (held-out sets), so one
-compilation serves the whole job (`TRACES`). The minibatch is split over the local devices and,
-on CPU, each device's slice runs in chunks of `simulate.CPU_CHUNK` (`SimConfig.chunk`), as
-`simulate.simulate_batch` does; a minibatch that does not fill the devices' slices and chunks
-is padded with copies of its last scenario that are dropped before the loss is aggregated.
+The step (`make_step`) is a function of (θ, optimiser state, scenarios, weights, sharpness,
+update): simulate the minibatch with the smooth yaw saturation of sharpness n
+(`controller.saturate`; n = 0: hard clip), aggregate, differentiate, and apply the optax update
+in compiled code (no eager update, no host sync per leaf); with `update = 0` it only evaluates
+(held-out sets), so one compiled set serves the whole job (`TRACES`).
+
+**Two programs** (`splits`: the mean loss and a minibatch of one chunk per device, the
+default job): a forward program returns the loss, its aux and the residuals of its reverse
+pass (`jax.vjp` of `_loss`: reverse mode through the whole loss), and a backward program
+computes the gradient from them and applies the optax update; an evaluation runs the forward
+program alone. At the first call of a shape the forward program compiles in a thread while the
+backward one is traced and lowered, and then both compile at once (`_compile_split`): XLA's
+compile keeps ~1.4 of the 2 development cores busy, two compiles fill both (docs/timings.md,
+session 26). **One program** (`_step`) otherwise: with CVaR, and with several chunks per
+device, whose reverse passes run chunk by chunk (below; two programs would hold every chunk's
+residuals at once).
+
+The minibatch is split over the local devices and, on CPU, each device's slice runs in chunks
+of `simulate.CPU_CHUNK` (`SimConfig.chunk`), as `simulate.simulate_batch` does; a minibatch
+that does not fill the devices' slices and chunks is padded with copies of its last scenario
+that are dropped before the loss is aggregated.
 
 **Gradient by chunk** (`_loss_and_grad`): the minibatch's gradient is the chain rule through
 the aggregate, ∂L/∂θ = Σ_i (∂L/∂J_i)(∂J_i/∂θ) + ∂reg/∂θ, with each chunk's part computed where
@@ -41,12 +53,14 @@ the map that is run.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Mapping
 from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from tvsjax import _programs
@@ -63,8 +77,10 @@ TRACES = {"loss": 0}
 
 
 def programs_built() -> int:
-    """Tuner programs traced or loaded from the program cache in this process."""
-    return TRACES["loss"] + _programs.STATS["loaded:tuner-step"]
+    """Tuner programs traced or loaded from the program cache in this process (the split
+    step's forward and backward programs count once, by the forward program)."""
+    return (TRACES["loss"] + _programs.STATS["loaded:tuner-step"]
+            + _programs.STATS["loaded:tuner-forward"])
 
 
 def init_theta(names, cp: ControllerParams) -> dict[str, jax.Array]:
@@ -267,9 +283,110 @@ _step = _programs.jit(_step_impl, "tuner-step")
 the program cache (`tvsjax._programs`; the CLI does)."""
 
 
+# -- the step as two programs ------------------------------------------------------------------
+
+_RESIDUALS: dict[str, tuple[Any, Any, list]] = {}
+"""Per forward call (`_programs.signature` of its arguments): the structure of the forward
+program's residuals (the pytree of the `jax.vjp` function), the loss's dtype and the residuals'
+shapes, recorded when the forward program is traced, for the backward program's trace."""
+
+
+def splits(scenarios, sim_config: _sim.SimConfig, robust) -> bool:
+    """Whether `make_step`'s step runs as two programs (`_forward`, `_backward`): with the mean
+    loss (no CVaR) and a minibatch that runs as one chunk on each device. Otherwise it is one
+    program (`_step`): reverse mode per chunk keeps one chunk's residuals at a time, which two
+    programs could not (every chunk's would wait for the backward program)."""
+    if robust[1]:
+        return False
+    n = _devices.batch_size(scenarios)
+    return _sim.chunk_size(n, sim_config, _devices.n_shards(n, exact=False)) == 0
+
+
+def _forward_impl(key, theta, scenarios, weights, sharpness, sim_config, objective, robust):
+    """The forward program: (loss, aux, residuals), the loss of `_loss` and the residuals of
+    its reverse pass with respect to θ (`jax.vjp`), strongly typed and held whole on every
+    device, so the backward program is lowered for exactly the arrays it will get."""
+
+    def loss_of(th):
+        return _loss(th, scenarios, weights, sharpness, sim_config, objective, robust)
+
+    loss, vjp, aux = jax.vjp(loss_of, theta, has_aux=True)
+    residuals, tree = jax.tree.flatten(vjp)
+    residuals = [jax.lax.convert_element_type(r, jnp.result_type(r)) for r in residuals]
+    _RESIDUALS[key] = (tree, loss.dtype, [jax.ShapeDtypeStruct(r.shape, r.dtype)
+                                          for r in residuals])
+    shards = _devices.n_shards(_devices.batch_size(scenarios), exact=False)
+    if shards > 1:
+        placed = _devices.replicated(shards)
+        residuals = [jax.lax.with_sharding_constraint(r, placed) for r in residuals]
+    return loss, aux, residuals
+
+
+def _backward_impl(key, residuals, theta, opt_state, scenarios, weights, sharpness,
+                   sim_config, objective, robust, tune_items):
+    """The backward program: ∂loss/∂θ from the forward program's residuals, and the optax
+    update: (θ, optimiser state, gradient finite, gradient). The minibatch's
+    arguments are read only where this process loaded the forward program from the program
+    cache but must trace this one (the residuals' structure is then traced again, abstractly)."""
+    if key not in _RESIDUALS:
+        eqx.filter_eval_shape(_forward_impl, key, theta, scenarios, weights, sharpness,
+                              sim_config, objective, robust)
+    tree, dtype, _ = _RESIDUALS[key]
+    (grad,) = jax.tree.unflatten(tree, residuals)(jnp.ones((), dtype))
+    updates, opt_state = make_optimizer(dict(tune_items)).update(grad, opt_state, theta)
+    return optax.apply_updates(theta, updates), opt_state, all_finite(grad), grad
+
+
+_forward = _programs.jit(_forward_impl, "tuner-forward")
+_backward = _programs.jit(_backward_impl, "tuner-backward")
+
+
+def _placeholders(shapes, shards: int) -> list:
+    """Zero arrays of the residuals' shapes, dtypes and placement, to lower the backward
+    program before the forward program has run."""
+    out = [np.zeros(s.shape, s.dtype) for s in shapes]
+    return jax.device_put(out, _devices.replicated(shards)) if shards > 1 else out
+
+
+def _compile_split(key, fargs, bargs) -> None:
+    """Prepare the two programs of one shape with their compiles overlapping: trace and lower
+    the forward program, compile it in a thread while the backward program is traced (from the
+    residuals' structure the forward trace recorded) and lowered, compile that, and wait. XLA's
+    compile releases the GIL and keeps about 1.4 of the 2 development cores busy, so the two
+    compiles share the cores (docs/timings.md, session 26). The later calls run the compiled
+    executables (`_programs.jit`'s `lower`)."""
+    lowered = _forward.lower(key, *fargs)
+    failed: list[BaseException] = []
+
+    def compile_forward():
+        try:
+            lowered.compile()
+        except BaseException as exc:  # noqa: BLE001 - raised in the caller's thread below
+            failed.append(exc)
+
+    thread = threading.Thread(target=compile_forward, name="tvsjax-compile-forward",
+                              daemon=True)
+    thread.start()
+    try:
+        if key in _RESIDUALS:  # traced here
+            shapes = _RESIDUALS[key][2]
+        else:  # loaded from the program cache
+            shapes = lowered.out_info[2]
+        shards = _devices.n_shards(_devices.batch_size(fargs[1]), exact=False)
+        _backward.lower(*bargs(_placeholders(shapes, shards))).compile()
+    finally:
+        thread.join()
+    if failed:
+        raise failed[0]
+
+
 def make_step(spec, sim_config: _sim.SimConfig):
     """(optimiser, step): `step(theta, opt_state, scenarios, weights, sharpness, update)` ->
-    (theta, opt_state, loss, aux, finite_gradient); one compiled program per shape."""
+    (theta, opt_state, loss, aux, finite_gradient). Where `splits` holds (the default job) it
+    runs two programs, the forward pass and the backward pass with the optax update, compiled
+    in parallel at the first call of each shape (`_compile_split`); with `update` False (a
+    held-out evaluation) only the forward program runs and `finite_gradient` is True (no
+    gradient is computed). Otherwise it is one program (`_step`). One compiled set per shape."""
     objective, robust = _static(spec)
     tune_items = tuple(sorted((k, v) for k, v in spec.tune.items()))
     opt = make_optimizer(spec.tune)
@@ -278,8 +395,24 @@ def make_step(spec, sim_config: _sim.SimConfig):
         # one input placement for every call (outputs of a step split over several devices
         # come back replicated over them), so the step compiles once per shape
         theta, opt_state = _devices.uncommitted((theta, opt_state))
-        out = _step(theta, opt_state, scenarios, weights, jnp.asarray(sharpness, float),
-                    jnp.asarray(update, bool), sim_config, objective, robust, tune_items)
-        return _devices.uncommitted(out)
+        sharpness, update = jnp.asarray(sharpness, float), jnp.asarray(update, bool)
+        if not splits(scenarios, sim_config, robust):
+            out = _step(theta, opt_state, scenarios, weights, sharpness, update, sim_config,
+                        objective, robust, tune_items)
+            return _devices.uncommitted(out)
+        fargs = (theta, scenarios, weights, sharpness, sim_config, objective, robust)
+        key = _programs.signature(fargs)
+
+        def bargs(residuals):
+            return (key, residuals, theta, opt_state, scenarios, weights, sharpness,
+                    sim_config, objective, robust, tune_items)
+
+        prepared = ("tuner-split", key, _programs.signature((theta, opt_state, tune_items)))
+        _programs.remember(prepared, lambda: _compile_split(key, fargs, bargs))
+        loss, aux, residuals = _forward(key, *fargs)
+        if not bool(update):  # a held-out evaluation: no backward pass
+            return theta, opt_state, *_devices.uncommitted((loss, aux)), np.bool_(True)
+        theta, opt_state, finite, _ = _backward(*bargs(residuals))
+        return _devices.uncommitted((theta, opt_state, loss, aux, finite))
 
     return opt, step
