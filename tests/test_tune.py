@@ -274,6 +274,22 @@ def _assert_same_gradient(spec, got, ref, rtol):
         assert np.linalg.norm(a - b) <= rtol * np.linalg.norm(b), name
 
 
+def _use_surrogate(monkeypatch, spec):
+    """Replace the closed loop by a cheap smooth function of each scenario's tuned controller
+    values (different per scenario), and the objective by its square, so a test's programs
+    compile in seconds."""
+
+    def surrogate(scenario, config):
+        cp = scenario.controller
+        c = 1.0 + jnp.tanh(scenario.manoeuvre.v0 / 10.0 - 1.0)  # differs per scenario
+        x = sum(jnp.sum(jnp.sin(c * jnp.asarray(tstep._params.get(cp, n)))) for n in spec.names)
+        return types.SimpleNamespace(kpis={"x": x}, status=jnp.int32(0))
+
+    monkeypatch.setattr(tstep._sim, "simulate", surrogate)
+    monkeypatch.setattr(tstep._obj, "scenario_objective",
+                        lambda res, s, w: (res.kpis["x"] ** 2, {"x": res.kpis["x"]}))
+
+
 @pytest.mark.parametrize("cvar_weight", [0.0, 1.0])
 def test_gradient_by_chunk_composes_like_reverse_mode(cvar_weight, x64, monkeypatch):
     """The tuner's gradient (`_loss_and_grad`: each chunk's part of the chain rule through the
@@ -285,16 +301,7 @@ def test_gradient_by_chunk_composes_like_reverse_mode(cvar_weight, x64, monkeypa
     unequal weights, CVaR (at `cvar_weight`), the smoothness penalty, padding and chunks. The
     closed loop itself: the slow test below and the finite-difference test above."""
     spec, args = _gradient_case(cvar_weight)
-
-    def surrogate(scenario, config):
-        cp = scenario.controller
-        c = 1.0 + jnp.tanh(scenario.manoeuvre.v0 / 10.0 - 1.0)  # differs per scenario
-        x = sum(jnp.sum(jnp.sin(c * jnp.asarray(tstep._params.get(cp, n)))) for n in spec.names)
-        return types.SimpleNamespace(kpis={"x": x}, status=jnp.int32(0))
-
-    monkeypatch.setattr(tstep._sim, "simulate", surrogate)
-    monkeypatch.setattr(tstep._obj, "scenario_objective",
-                        lambda res, s, w: (res.kpis["x"] ** 2, {"x": res.kpis["x"]}))
+    _use_surrogate(monkeypatch, spec)
     got, ref = _both_gradients(args)
     assert len(set(np.round(np.asarray(got[0][1]["objective"]), 9))) == 3
     _assert_same_gradient(spec, got, ref, rtol=1e-10)
@@ -315,16 +322,7 @@ def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
     theta, sc, w, _, cfg, objective, robust = args
     cfg = dataclasses.replace(cfg, chunk=None)  # one chunk per device: the split step
     assert tstep.splits(sc, cfg, robust) and not tstep.splits(sc, args[4], robust)
-
-    def surrogate(scenario, config):
-        cp = scenario.controller
-        c = 1.0 + jnp.tanh(scenario.manoeuvre.v0 / 10.0 - 1.0)
-        x = sum(jnp.sum(jnp.sin(c * jnp.asarray(tstep._params.get(cp, n)))) for n in spec.names)
-        return types.SimpleNamespace(kpis={"x": x}, status=jnp.int32(0))
-
-    monkeypatch.setattr(tstep._sim, "simulate", surrogate)
-    monkeypatch.setattr(tstep._obj, "scenario_objective",
-                        lambda res, s, w: (res.kpis["x"] ** 2, {"x": res.kpis["x"]}))
+    _use_surrogate(monkeypatch, spec)
     opt, step = tstep.make_step(spec, cfg)
     state = opt.init(theta)
     items = tuple(sorted(spec.tune.items()))
@@ -362,6 +360,35 @@ def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
     assert compiled == []
     assert float(again[2]) == float(got[2]) and float(held[2]) == float(got[2])
     for a, b in zip(jax.tree.leaves(held[:2]), jax.tree.leaves((theta, state)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_backward_program_is_traced_after_a_loaded_forward_program(x64, monkeypatch,
+                                                                       tmp_path):
+    """A program cache that holds the two-program step's forward program but not its backward
+    one (a pruned or unwritable entry): the next process loads the forward program, traces the
+    backward one from an abstract trace of the forward pass (`_backward_impl`) and gets the
+    same step as the process that traced both (surrogate closed loop as above; bit for bit)."""
+    monkeypatch.setattr(_programs, "_DIR", None)
+    monkeypatch.setattr(_programs, "_MEMO", {})
+    cache = _programs.enable(tmp_path / "programs")
+    spec, args = _gradient_case(0.0)
+    theta, sc, w, _, cfg, objective, robust = args
+    cfg = dataclasses.replace(cfg, chunk=None)
+    _use_surrogate(monkeypatch, spec)
+    monkeypatch.setattr(tstep, "_RESIDUALS", {})
+    opt, step = tstep.make_step(spec, cfg)
+    state = opt.init(theta)
+    first = step(theta, state, sc, w, 1.5, True)
+    (backward,) = cache.glob("tuner-backward-*")
+    backward.unlink()
+    _programs.clear_memo()
+    tstep._RESIDUALS.clear()  # as a new process: nothing traced yet
+    loaded = _programs.STATS["loaded:tuner-forward"]
+    again = step(theta, state, sc, w, 1.5, True)
+    assert _programs.STATS["loaded:tuner-forward"] == loaded + 1
+    assert list(cache.glob("tuner-backward-*"))  # traced and stored again
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 

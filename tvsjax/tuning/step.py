@@ -305,7 +305,9 @@ def splits(scenarios, sim_config: _sim.SimConfig, robust) -> bool:
 def _forward_impl(key, theta, scenarios, weights, sharpness, sim_config, objective, robust):
     """The forward program: (loss, aux, residuals), the loss of `_loss` and the residuals of
     its reverse pass with respect to θ (`jax.vjp`), strongly typed and held whole on every
-    device, so the backward program is lowered for exactly the arrays it will get."""
+    device, so the backward program is lowered for exactly the arrays it will get. Tracing it
+    records the residuals' structure in `_RESIDUALS[key]` (`key`: `_programs.signature` of the
+    other arguments), which the backward program's trace reads."""
 
     def loss_of(th):
         return _loss(th, scenarios, weights, sharpness, sim_config, objective, robust)
