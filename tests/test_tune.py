@@ -363,6 +363,31 @@ def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.parametrize("cvar_weight, chunk", [(1.0, None), (0.0, 1)])
+def test_cvar_and_chunked_minibatches_keep_the_one_program_step(cvar_weight, chunk, x64,
+                                                                 monkeypatch):
+    """With CVaR, or with several chunks per device (chunks of 1 here), `make_step`'s step is
+    the one-program step (`_step`, per-chunk reverse passes): it returns what `_step_impl`
+    returns when jitted on its own (the same program; surrogate closed loop as above), and an
+    evaluation leaves θ and the optimiser state as they are."""
+    spec, args = _gradient_case(cvar_weight)
+    theta, sc, w, _, cfg, objective, robust = args
+    cfg = dataclasses.replace(cfg, chunk=chunk)
+    assert not tstep.splits(sc, cfg, robust)
+    _use_surrogate(monkeypatch, spec)
+    opt, step = tstep.make_step(spec, cfg)
+    state = opt.init(theta)
+    items = tuple(sorted(spec.tune.items()))
+    one = jax.jit(lambda th, st, update: tstep._step_impl(th, st, sc, w, 2.0, update, cfg,
+                                                          objective, robust, items))
+    for update in (True, False):
+        got, ref = step(theta, state, sc, w, 2.0, update), one(theta, state, update)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    for a, b in zip(jax.tree.leaves(got[:2]), jax.tree.leaves((theta, state)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_the_backward_program_is_traced_after_a_loaded_forward_program(x64, monkeypatch,
                                                                        tmp_path):
     """A program cache that holds the two-program step's forward program but not its backward
