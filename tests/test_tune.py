@@ -98,8 +98,9 @@ def test_bad_jobs_name_the_key(patch, key):
 
 def test_step_compiles_once_and_improves(uninterrupted):
     res, out, traces = uninterrupted
-    # one program (traced, or loaded from the session's program cache when an earlier module of
-    # this worker built it) serves every training step and every held-out evaluation
+    # one trace of the loss (or the programs loaded from the session's program cache when an
+    # earlier module of this worker built them) serves every training step and every held-out
+    # evaluation: the small job's step is the two-program one (tuning.step.splits)
     assert traces == 1
     assert res.summary["nonfinite_gradients"] == 0
     # the first step's wall time (its compilation or cache load included) is part of the run's
