@@ -308,6 +308,22 @@ def test_gradient_by_chunk_composes_like_reverse_mode(cvar_weight, x64, monkeypa
     _assert_same_gradient(spec, got, ref, rtol=1e-10)
 
 
+def _surrogate_steps(monkeypatch, cvar_weight, chunk):
+    """The small job of `_gradient_case(cvar_weight)` with `SimConfig.chunk` = `chunk`, the
+    surrogate closed loop (`_use_surrogate`): (spec, (θ, scenarios, weights, config, objective,
+    robust), `make_step`'s step, the one-program step `_step_impl` jitted on its own at
+    sharpness 2 as `one(θ, state, update)`, the initial optimiser state)."""
+    spec, args = _gradient_case(cvar_weight)
+    theta, sc, w, _, cfg, objective, robust = args
+    cfg = dataclasses.replace(cfg, chunk=chunk)
+    _use_surrogate(monkeypatch, spec)
+    opt, step = tstep.make_step(spec, cfg)
+    items = tuple(sorted(spec.tune.items()))
+    one = jax.jit(lambda th, st, update: tstep._step_impl(th, st, sc, w, 2.0, update, cfg,
+                                                          objective, robust, items))
+    return spec, (theta, sc, w, cfg, objective, robust), step, one, opt.init(theta)
+
+
 def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
     """`make_step`'s step where `splits` holds (the mean loss, one chunk per device: the default
     job) runs a forward program (the loss and the residuals of its reverse pass, `jax.vjp`) and
@@ -319,16 +335,12 @@ def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
     evaluation (`update` False) runs the forward program only and leaves θ as it is; and the
     later calls compile nothing. The objective's spec (smoothness 0.5, CVaR level 0.4)
     is this test's alone, so no other test's call shares these traced programs."""
-    spec, args = _gradient_case(0.0)
-    theta, sc, w, _, cfg, objective, robust = args
-    cfg = dataclasses.replace(cfg, chunk=None)  # one chunk per device: the split step
-    assert tstep.splits(sc, cfg, robust) and not tstep.splits(sc, args[4], robust)
-    _use_surrogate(monkeypatch, spec)
-    opt, step = tstep.make_step(spec, cfg)
-    state = opt.init(theta)
+    # chunk None: one chunk per device, the split step (chunks of 1 would not split)
+    spec, (theta, sc, w, cfg, objective, robust), step, one, state = _surrogate_steps(
+        monkeypatch, 0.0, None)
+    assert tstep.splits(sc, cfg, robust)
+    assert not tstep.splits(sc, dataclasses.replace(cfg, chunk=1), robust)
     items = tuple(sorted(spec.tune.items()))
-    one = jax.jit(lambda th, st, update: tstep._step_impl(th, st, sc, w, 2.0, update, cfg,
-                                                          objective, robust, items))
     got, ref = step(theta, state, sc, w, 2.0, True), one(theta, state, True)
     assert float(got[2]) == pytest.approx(float(ref[2]), rel=1e-12)
     np.testing.assert_allclose(got[3]["objective"], ref[3]["objective"], rtol=1e-12)
@@ -371,16 +383,9 @@ def test_cvar_and_chunked_minibatches_keep_the_one_program_step(cvar_weight, chu
     the one-program step (`_step`, per-chunk reverse passes): it returns what `_step_impl`
     returns when jitted on its own (the same program; surrogate closed loop as above), and an
     evaluation leaves θ and the optimiser state as they are."""
-    spec, args = _gradient_case(cvar_weight)
-    theta, sc, w, _, cfg, objective, robust = args
-    cfg = dataclasses.replace(cfg, chunk=chunk)
+    _, (theta, sc, w, cfg, _, robust), step, one, state = _surrogate_steps(
+        monkeypatch, cvar_weight, chunk)
     assert not tstep.splits(sc, cfg, robust)
-    _use_surrogate(monkeypatch, spec)
-    opt, step = tstep.make_step(spec, cfg)
-    state = opt.init(theta)
-    items = tuple(sorted(spec.tune.items()))
-    one = jax.jit(lambda th, st, update: tstep._step_impl(th, st, sc, w, 2.0, update, cfg,
-                                                          objective, robust, items))
     for update in (True, False):
         got, ref = step(theta, state, sc, w, 2.0, update), one(theta, state, update)
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
@@ -398,13 +403,8 @@ def test_the_backward_program_is_traced_after_a_loaded_forward_program(x64, monk
     monkeypatch.setattr(_programs, "_DIR", None)
     monkeypatch.setattr(_programs, "_MEMO", {})
     cache = _programs.enable(tmp_path / "programs")
-    spec, args = _gradient_case(0.0)
-    theta, sc, w, _, cfg, objective, robust = args
-    cfg = dataclasses.replace(cfg, chunk=None)
-    _use_surrogate(monkeypatch, spec)
     monkeypatch.setattr(tstep, "_RESIDUALS", {})
-    opt, step = tstep.make_step(spec, cfg)
-    state = opt.init(theta)
+    _, (theta, sc, w, _, _, _), step, _, state = _surrogate_steps(monkeypatch, 0.0, None)
     first = step(theta, state, sc, w, 1.5, True)
     (backward,) = cache.glob("tuner-backward-*")
     backward.unlink()
