@@ -224,6 +224,65 @@ def test_a_sharded_program_round_trips(cache):
     assert _programs.STATS["loaded:test-sharded"] == loaded + 1
 
 
+def _rows(batch, scale):
+    """(a replicated total, per-row results split along the batch on two devices)."""
+    rows = _devices.vmap_sharded(lambda r: jnp.cumsum(r) * scale, batch, shards=2)
+    rows = jax.lax.with_sharding_constraint(rows, _devices.along_batch(2))
+    return jnp.sum(rows), rows
+
+
+def _rows_placement(out, n):
+    return [_devices.replicated(n), _devices.along_batch(n)]
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_a_batch_split_output_keeps_its_placement_into_the_next_program(on, tmp_path,
+                                                                         monkeypatch):
+    """`jit(..., out_placement=...)` (the tuner's forward program leaves its residuals split
+    over the devices): a cached program's outputs are placed as the rule says, like
+    `filter_jit`'s by the function's own constraint; a program taking them back compiles once
+    for that placement and nothing on the next call; the values are `filter_jit`'s."""
+    if len(jax.local_devices()) < 2:
+        pytest.skip("needs two CPU devices (tests/conftest.py makes them)")
+    monkeypatch.setattr(_programs, "_DIR", None)
+    monkeypatch.setattr(_programs, "_MEMO", {})
+    if on:
+        _programs.enable(tmp_path / "programs")
+    produce = _programs.jit(_rows, "test-rows", out_placement=_rows_placement)
+    consume = _programs.jit(lambda rows, w: jnp.sum(rows * w, axis=1), "test-consume")
+    batch = jnp.asarray(np.random.default_rng(2).normal(size=(4, 5)), jnp.float32)
+    total, rows = produce(batch, 0.5)
+    assert rows.sharding == _devices.along_batch(2)
+    assert total.sharding.is_fully_replicated
+    same((total, rows), eqx.filter_jit(_rows)(batch, 0.5))
+    w = np.linspace(0.0, 1.0, 5, dtype=np.float32)
+    same(consume(rows, w), jnp.sum(np.asarray(rows) * w, axis=1))
+    again, compiled = batch * 2, []
+
+    def count(event, duration, **kw):
+        compiled.append(event) if event.endswith("backend_compile_duration") else None
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        total, rows = produce(again, 0.5)
+        out = consume(rows, w)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    assert compiled == []
+    same(out, jnp.sum(np.asarray(rows) * w, axis=1))
+
+
+def test_a_wrong_out_placement_is_reported_and_the_call_goes_on(cache):
+    if len(jax.local_devices()) < 2:
+        pytest.skip("needs two CPU devices (tests/conftest.py makes them)")
+    bad = _programs.jit(_rows, "test-bad-rows",
+                        out_placement=lambda out, n: [_devices.replicated(n)])
+    batch = jnp.ones((4, 5), jnp.float32)
+    with pytest.warns(RuntimeWarning, match="out_placement gave 1 placements for 2 output"):
+        out = bad(batch, 1.0)
+    same(out, eqx.filter_jit(_rows)(batch, 1.0))
+
+
 KEY_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     from test_tune import small_spec

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from tvsjax import UserError, _programs, cli, tune
+from tvsjax import devices as _devices
 from tvsjax.tuning import step as tstep
 from tvsjax.tuning.step import programs_built
 
@@ -352,6 +353,9 @@ def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
     fargs = (theta, sc, w, sharp, cfg, objective, robust)
     key = _programs.signature(fargs)
     _, _, residuals = tstep._forward(key, *fargs)
+    if jax.local_device_count() > 1:  # split where they were computed, nothing gathered
+        placed = [r.sharding == tstep._residual_placement(r.shape, 2) for r in residuals]
+        assert all(placed) and any(r.sharding == _devices.along_batch(2) for r in residuals)
     grad = tstep._backward(key, residuals, theta, state, sc, w, sharp, cfg, objective, robust,
                            items)[3]
     (_, _), grad_ref = jax.jit(lambda th: tstep._loss_and_grad(th, *fargs[1:]))(theta)

@@ -166,23 +166,46 @@ def program_key(name: str, args: tuple) -> str | None:
 
 
 class _Program:
-    """A loaded or freshly exported program: call it with the array leaves."""
+    """A loaded or freshly exported program: call it with the array leaves.
 
-    def __init__(self, exported, out_tree, out_static):
-        from tvsjax.devices import replicated
+    On n > 1 devices (`tvsjax.devices`) an argument already split along its leading axis over
+    them (`devices.along_batch`, as a program's batch-split output is) is passed as it is and
+    every other is replicated (`devices.replicated`): one compiled program per such placement
+    (a program called again with arguments placed as before compiles nothing). The outputs are
+    replicated, or placed by `out_placement(out, n)` (`jit`)."""
+
+    def __init__(self, exported, out_tree, out_static, out_placement=None):
+        from tvsjax.devices import along_batch, replicated
 
         self.out_tree, self.out_static = out_tree, out_static
-        n = exported.nr_devices
-        if n == 1:
-            self._call = jax.jit(exported.call)
-        else:  # the program runs on a mesh of n devices (`tvsjax.devices`): replicated ends,
-            # placed as `devices.replicated` places values (one placement, one compiled program)
-            rep = replicated(n)
-            self._call = jax.jit(exported.call, in_shardings=[rep] * len(exported.in_avals),
-                                 out_shardings=rep)
+        self._exported, self._n, self._calls = exported, exported.nr_devices, {}
+        if self._n == 1:
+            return
+        self._rep, self._along = replicated(self._n), along_batch(self._n)
+        self._out = self._rep
+        if out_placement is not None:
+            out = self.finish([jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exported.out_avals])
+            self._out = list(out_placement(out, self._n))
+            if len(self._out) != len(exported.out_avals):
+                raise ValueError(f"out_placement gave {len(self._out)} placements for "
+                                 f"{len(exported.out_avals)} output arrays")
+
+    def _call_for(self, leaves):
+        """The jitted call of the program for arguments placed as `leaves` are."""
+        key = None if self._n == 1 else tuple(getattr(x, "sharding", None) == self._along
+                                              for x in leaves)
+        call = self._calls.get(key)
+        if call is None:
+            if key is None:
+                call = jax.jit(self._exported.call)
+            else:
+                call = jax.jit(self._exported.call, out_shardings=self._out,
+                               in_shardings=[self._along if a else self._rep for a in key])
+            self._calls[key] = call
+        return call
 
     def __call__(self, leaves):
-        return self.finish(self._call(*leaves))
+        return self.finish(self._call_for(leaves)(*leaves))
 
     def finish(self, out):
         """The function's output from the program's output leaves."""
@@ -209,7 +232,7 @@ def _export(fn: Callable, name: str, leaves, treedef, static) -> tuple[Any, Any,
     return exported, box["tree"], box["static"]
 
 
-def _load(path: Path, name: str) -> _Program | None:
+def _load(path: Path, name: str, out_placement=None) -> _Program | None:
     from jax import export
 
     try:
@@ -218,7 +241,7 @@ def _load(path: Path, name: str) -> _Program | None:
         if record.get("format") != "tvsjax-program" or record.get("name") != name:
             raise ValueError("not a tvsjax program entry")
         exported = export.deserialize(bytearray(record["exported"]))
-        program = _Program(exported, record["out_tree"], record["out_static"])
+        program = _Program(exported, record["out_tree"], record["out_static"], out_placement)
     except Exception as exc:  # noqa: BLE001 - any unreadable entry is rebuilt
         _warn_once(f"load:{name}", f"cannot read {path} ({type(exc).__name__}: {exc}); "
                    "tracing the program again and replacing the entry")
@@ -254,14 +277,20 @@ def _prune(folder: Path, name: str) -> None:
         pass
 
 
-def jit(fn: Callable, name: str) -> Callable:
+def jit(fn: Callable, name: str, out_placement: Callable | None = None) -> Callable:
     """`equinox.filter_jit(fn)` whose lowered program is kept in the program cache when it is
     enabled (module docstring). `name` names the program's entries (letters, digits, "-").
 
     The returned function also has `lower(*args)`: the program for these arguments traced (or
     loaded) and lowered; its `compile()` compiles it, and the next call with arguments of the
     same shapes, types and placements runs that executable. XLA's compile releases the GIL, so
-    two programs can compile in threads while the caller goes on tracing (`tvsjax.tuning.step`)."""
+    two programs can compile in threads while the caller goes on tracing (`tvsjax.tuning.step`).
+
+    `out_placement(out, n)`, for a program on n > 1 devices: the placement (a
+    `jax.sharding.Sharding`) of each array leaf of the output `out` (given with
+    `jax.ShapeDtypeStruct` leaves), as a list in `jax.tree.leaves` order; default: every output
+    replicated. A cached program's outputs are placed by it; `fn`'s own sharding constraints
+    place `filter_jit`'s, so the two must agree (they change placement, never values)."""
     if not name or not all(c.isalnum() or c == "-" for c in name):
         raise ValueError(f"program name must be letters, digits and '-', got {name!r}")
     plain = eqx.filter_jit(fn)
@@ -278,7 +307,7 @@ def jit(fn: Callable, name: str) -> Callable:
             return None, leaves
         program = _MEMO.get(memo_key)
         if program is None and memo_key not in _MEMO:
-            program = _obtain(fn, name, args, leaves, treedef, static)
+            program = _obtain(fn, name, args, leaves, treedef, static, out_placement)
             _MEMO[memo_key] = program
         if program is None:
             STATS[f"fallback:{name}"] += 1
@@ -306,7 +335,8 @@ class _Lowered:
 
     def __init__(self, program: _Program, args: tuple):
         self._program = program
-        self._lowered = program._call.lower(*_split(args)[0])
+        leaves = _split(args)[0]
+        self._lowered = program._call_for(leaves).lower(*leaves)
 
     @property
     def out_info(self):
@@ -344,7 +374,7 @@ def signature(args: tuple) -> str:
     return h.hexdigest()[:32]
 
 
-def _obtain(fn, name, args, leaves, treedef, static) -> _Program | None:
+def _obtain(fn, name, args, leaves, treedef, static, out_placement) -> _Program | None:
     """The program for this call: from disk, else exported (and stored); None: use filter_jit."""
     from tvsjax._errors import UserError
 
@@ -355,12 +385,12 @@ def _obtain(fn, name, args, leaves, treedef, static) -> _Program | None:
         return None
     path = _DIR / f"{name}-{key[:32]}{SUFFIX}"
     if path.exists():
-        program = _load(path, name)
+        program = _load(path, name, out_placement)
         if program is not None:
             return program
     try:
         exported, out_tree, out_static = _export(fn, name, leaves, treedef, static)
-        program = _Program(exported, out_tree, out_static)
+        program = _Program(exported, out_tree, out_static, out_placement)
     except UserError:
         raise
     except Exception as exc:  # noqa: BLE001 - filter_jit raises the function's own errors

@@ -30,8 +30,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-__all__ = ["AXIS", "batch_size", "map_reduce_sharded", "map_sharded", "n_shards", "pad_batch",
-           "replicated", "uncommitted", "unpad", "vmap_sharded"]  # fmt: skip
+__all__ = ["AXIS", "along_batch", "batch_size", "map_reduce_sharded", "map_sharded", "n_shards",
+           "pad_batch", "replicated", "uncommitted", "unpad", "vmap_sharded"]  # fmt: skip
 
 AXIS = "batch"
 """Name of the mesh axis a batch is split along."""
@@ -80,6 +80,13 @@ def replicated(shards: int) -> NamedSharding:
     """The placement of a value held whole on each of the first `shards` local devices (the
     devices `map_sharded` splits a batch over)."""
     return NamedSharding(_mesh(shards), P())
+
+
+def along_batch(shards: int) -> NamedSharding:
+    """The placement of a value split along its leading axis over the first `shards` local
+    devices, as `map_sharded` splits a batch (the leading axis must be a multiple of
+    `shards`)."""
+    return NamedSharding(_mesh(shards), P(AXIS))
 
 
 def vmap_sharded(fn: Callable, batch: Any, shards: int | None = None, chunk: int = 0) -> Any:

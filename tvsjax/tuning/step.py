@@ -12,16 +12,17 @@ update): simulate the minibatch with the smooth yaw saturation of sharpness n
 in compiled code (no eager update, no host sync per leaf); with `update = 0` it only evaluates
 (held-out sets), so one compiled set serves the whole job (`TRACES`).
 
-**Two programs** (`splits`: the mean loss and a minibatch of one chunk per device, the
-default job): a forward program returns the loss, its aux and the residuals of its reverse
-pass (`jax.vjp` of `_loss`: reverse mode through the whole loss), and a backward program
-computes the gradient from them and applies the optax update; an evaluation runs the forward
-program alone. At the first call of a shape the forward program compiles in a thread while the
-backward one is traced and lowered, and then both compile at once (`_compile_split`): XLA's
-compile keeps ~1.4 of the 2 development cores busy, two compiles fill both (docs/timings.md,
-session 26). **One program** (`_step`) otherwise: with CVaR, and with several chunks per
-device, whose reverse passes run chunk by chunk (below; two programs would hold every chunk's
-residuals at once).
+**Two programs** (`splits`: the mean loss and a minibatch of one chunk per device, the default
+job): a forward program returns the loss, its aux and the residuals of its reverse pass
+(`jax.vjp` of `_loss`: reverse mode through the whole loss), left split over the devices where
+they were computed (`_residual_placement`: each device holds its own share, not the whole
+minibatch's), and a backward program computes the gradient from them and applies the optax
+update; an evaluation runs the forward program alone. At the first call of a shape the forward
+program compiles in a thread while the backward one is traced and lowered, and then both
+compile at once (`_compile_split`): XLA's compile keeps ~1.4 of the 2 development cores busy,
+two compiles fill both (docs/timings.md, session 26). **One program** (`_step`) otherwise: with
+CVaR, and with several chunks per device, whose reverse passes run chunk by chunk (below; two
+programs would hold every chunk's residuals at once).
 
 The minibatch is split over the local devices and, on CPU, each device's slice runs in chunks
 of `simulate.CPU_CHUNK` (`SimConfig.chunk`), as `simulate.simulate_batch` does; a minibatch
@@ -302,12 +303,31 @@ def splits(scenarios, sim_config: _sim.SimConfig, robust) -> bool:
     return _sim.chunk_size(n, sim_config, _devices.n_shards(n, exact=False)) == 0
 
 
+def _residual_placement(shape, shards: int):
+    """Where the forward program leaves a residual of this shape on `shards` > 1 devices: split
+    along its leading axis (`devices.along_batch`) when that axis is a multiple of `shards`,
+    as the residuals of the sharded closed loop are (`jax.shard_map` stacks each device's along
+    axis 0), else whole on every device (`devices.replicated`). So nothing is gathered between
+    the two programs, and the backward program is lowered for the placement it will get."""
+    if len(shape) and shape[0] % shards == 0:
+        return _devices.along_batch(shards)
+    return _devices.replicated(shards)
+
+
+def _forward_placement(out, shards: int) -> list:
+    """The forward program's output placements (`_programs.jit`'s `out_placement`): the loss
+    and its aux replicated, each residual by `_residual_placement`."""
+    loss, aux, residuals = out
+    return ([_devices.replicated(shards)] * len(jax.tree.leaves((loss, aux)))
+            + [_residual_placement(r.shape, shards) for r in residuals])
+
+
 def _forward_impl(key, theta, scenarios, weights, sharpness, sim_config, objective, robust):
     """The forward program: (loss, aux, residuals), the loss of `_loss` and the residuals of
-    its reverse pass with respect to θ (`jax.vjp`), strongly typed and held whole on every
-    device, so the backward program is lowered for exactly the arrays it will get. Tracing it
-    records the residuals' structure in `_RESIDUALS[key]` (`key`: `_programs.signature` of the
-    other arguments), which the backward program's trace reads."""
+    its reverse pass with respect to θ (`jax.vjp`), strongly typed and placed by
+    `_residual_placement`, so the backward program is lowered for exactly the arrays it will
+    get. Tracing it records the residuals' structure in `_RESIDUALS[key]` (`key`:
+    `_programs.signature` of the other arguments), which the backward program's trace reads."""
 
     def loss_of(th):
         return _loss(th, scenarios, weights, sharpness, sim_config, objective, robust)
@@ -319,8 +339,8 @@ def _forward_impl(key, theta, scenarios, weights, sharpness, sim_config, objecti
                                           for r in residuals])
     shards = _devices.n_shards(_devices.batch_size(scenarios), exact=False)
     if shards > 1:
-        placed = _devices.replicated(shards)
-        residuals = [jax.lax.with_sharding_constraint(r, placed) for r in residuals]
+        residuals = [jax.lax.with_sharding_constraint(r, _residual_placement(r.shape, shards))
+                     for r in residuals]
     return loss, aux, residuals
 
 
@@ -339,15 +359,17 @@ def _backward_impl(key, residuals, theta, opt_state, scenarios, weights, sharpne
     return optax.apply_updates(theta, updates), opt_state, all_finite(grad), grad
 
 
-_forward = _programs.jit(_forward_impl, "tuner-forward")
+_forward = _programs.jit(_forward_impl, "tuner-forward", out_placement=_forward_placement)
 _backward = _programs.jit(_backward_impl, "tuner-backward")
 
 
 def _placeholders(shapes, shards: int) -> list:
-    """Zero arrays of the residuals' shapes, dtypes and placement, to lower the backward
-    program before the forward program has run."""
+    """Zero arrays of the residuals' shapes, dtypes and placement (`_residual_placement`), to
+    lower the backward program before the forward program has run."""
     out = [np.zeros(s.shape, s.dtype) for s in shapes]
-    return jax.device_put(out, _devices.replicated(shards)) if shards > 1 else out
+    if shards == 1:
+        return out
+    return [jax.device_put(x, _residual_placement(x.shape, shards)) for x in out]
 
 
 def _compile_split(key, fargs, bargs) -> None:
