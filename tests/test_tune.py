@@ -16,7 +16,9 @@ import pytest
 
 from tvsjax import UserError, _programs, cli, tune
 from tvsjax import devices as _devices
+from tvsjax.controller import Allocation
 from tvsjax.tuning import step as tstep
+from tvsjax.tuning import validate as tval
 from tvsjax.tuning.step import programs_built
 
 # batch_size 3 on the suite's two devices: the minibatch is padded to 4 (a copy of its last
@@ -378,6 +380,54 @@ def test_the_two_program_step_is_the_one_program_step(x64, monkeypatch):
     assert float(again[2]) == float(got[2]) and float(held[2]) == float(got[2])
     for a, b in zip(jax.tree.leaves(held[:2]), jax.tree.leaves((theta, state)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("stacked", [True, False])
+def test_exact_validation_is_one_program_for_both_sets_and_controllers(stacked, x64,
+                                                                       monkeypatch):
+    """`validate_exact` runs both sets under both controllers as one batch (one compiled
+    exact-allocator program, whose host callbacks keep it out of JAX's persistent cache), or
+    set by set where the sets do not stack: either way every table holds what
+    `_objective_set` gives for that set and θ alone (surrogate closed loop, `_use_surrogate`;
+    float64, so equal to rounding)."""
+    spec = small_spec()
+    _use_surrogate(monkeypatch, spec)
+    sets = {"train": tune._config.build_job(spec.train),
+            "heldout": tune._config.build_job(spec.heldout)}
+    cp0 = jax.tree.map(lambda a: a[0], sets["train"].scenarios.controller)
+    rng = np.random.default_rng(5)
+    theta = {k: np.asarray(v) + 0.1 * rng.normal(size=np.shape(v))
+             for k, v in tune.init_theta(spec.names, cp0).items()}
+    if not stacked:
+        monkeypatch.setattr(tval, "_stack", lambda trees: None)
+    calls = []
+    inner = tval._objective_set
+    monkeypatch.setattr(tval, "_objective_set", lambda *a: calls.append(1) or inner(*a))
+    cfg = sets["train"].sim_config
+    tables = tval.validate_exact(spec, sets, theta, cfg)
+    assert len(calls) == (1 if stacked else 4)
+    exact = dataclasses.replace(cfg, allocation=Allocation.EXACT)
+    objective = tuple(sorted(spec.objective.items()))
+    for label, th in (("baseline", {k: 0.0 * v for k, v in theta.items()}), ("tuned", theta)):
+        for part, job in sets.items():
+            n = len(job.names)
+            rows = {k: np.broadcast_to(v, (n,) + np.shape(v)) for k, v in th.items()}
+            obj = np.asarray(inner(job.scenarios, rows, exact, objective)[0])
+            got = tables[f"{label}/exact/{part}"]
+            assert got["names"] == list(job.names)
+            np.testing.assert_allclose(got["objective"], obj, rtol=1e-12)
+    assert tables["tuned/exact/train"]["objective"] != tables["baseline/exact/train"]["objective"]
+
+
+def test_sets_stack_only_with_equal_leaves():
+    a = {"x": np.ones((2, 3)), "y": np.zeros(2, np.int32)}
+    b = {"x": np.full((1, 3), 2.0), "y": np.ones(1, np.int32)}
+    out = tval._stack([a, b])
+    np.testing.assert_array_equal(out["x"], [[1, 1, 1], [1, 1, 1], [2, 2, 2]])
+    np.testing.assert_array_equal(out["y"], [0, 0, 1])
+    assert tval._stack([a, {"x": np.ones((1, 4)), "y": b["y"]}]) is None  # trailing shape
+    assert tval._stack([a, {"x": b["x"], "y": np.ones(1)}]) is None  # dtype
+    assert tval._stack([a, {"x": b["x"]}]) is None  # structure
 
 
 @pytest.mark.parametrize("cvar_weight, chunk", [(1.0, None), (0.0, 1)])

@@ -66,33 +66,64 @@ def table(names, obj, terms, kpis, status):
 
 
 @eqx.filter_jit
-def _objective_set(scenarios, theta, sim_config, objective):
-    """Objective, terms, KPIs and status of a batch (forward only, hard clip)."""
+def _objective_set(scenarios, thetas, sim_config, objective):
+    """Objective, terms, KPIs and status of a batch (forward only, hard clip), each scenario
+    under its own θ (`thetas`: one row per scenario)."""
     w = dict(objective)
 
-    def one(s):
+    def one(s, theta):
         cp = apply_theta(s.controller, theta)
         cp = eqx.tree_at(lambda c: c.yaw_sharpness, cp, jnp.zeros(()))
         res = _sim.simulate(eqx.tree_at(lambda q: q.controller, s, cp), sim_config)
         total, terms = _obj.scenario_objective(res, s, w)
         return total, terms, res.kpis, res.status
 
-    return jax.vmap(one)(scenarios)
+    return jax.vmap(one)(scenarios, thetas)
+
+
+def _stack(trees):
+    """The batches `trees` as one (NumPy leaves), or None where their leaves differ in
+    structure, dtype or trailing shape."""
+    if len({jax.tree.structure(t) for t in trees}) != 1:
+        return None
+    leaves = [jax.tree.leaves(t) for t in trees]
+    out = []
+    for parts in zip(*leaves, strict=True):
+        parts = [np.asarray(p) for p in parts]
+        if len({(p.shape[1:], p.dtype) for p in parts}) != 1:
+            return None
+        out.append(np.concatenate(parts))
+    return jax.tree.unflatten(jax.tree.structure(trees[0]), out)
 
 
 def validate_exact(spec, sets, best_theta, sim_config):
     """Tables `{baseline,tuned}/exact/{train,heldout}` under the exact allocator.
-    `sets`: {"train": job, "heldout": job} (`config.Job`)."""
+    `sets`: {"train": job, "heldout": job} (`config.Job`).
+
+    Every table comes from one compiled program where the sets' scenarios stack (the same
+    leaves and trailing shapes, as where one tuner step program evaluates both sets): both
+    sets under both controllers in one batch. The exact allocator's host callbacks keep XLA's
+    executable out of JAX's persistent cache, so each distinct program compiles in every job,
+    warm or cold."""
     cfg = dataclasses.replace(sim_config, allocation=Allocation.EXACT)
     objective = tuple(sorted(spec.objective.items()))
+    zero = {k: np.zeros(np.shape(v), np.asarray(v).dtype) for k, v in best_theta.items()}
+    runs = [(label, th, part, job) for label, th in (("baseline", zero), ("tuned", best_theta))
+            for part, job in sets.items()]
+    rows = [{k: np.broadcast_to(np.asarray(v), (len(job.names),) + np.shape(v))
+             for k, v in th.items()} for _, th, _, job in runs]
+    batch, thetas = _stack([job.scenarios for *_, job in runs]), _stack(rows)
+    if batch is not None and thetas is not None:
+        results = jax.tree.map(np.asarray, _objective_set(batch, thetas, cfg, objective))
+        ends = np.cumsum([len(job.names) for *_, job in runs])
+        parts = [jax.tree.map(lambda a, s=s, e=e: a[s:e], results)
+                 for s, e in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True)]
+    else:  # one program per set
+        parts = [jax.tree.map(np.asarray, _objective_set(job.scenarios, row, cfg, objective))
+                 for (*_, job), row in zip(runs, rows, strict=True)]
     out = {}
-    zero = {k: jnp.zeros_like(v) for k, v in best_theta.items()}
-    for label, th in (("baseline", zero), ("tuned", best_theta)):
-        for part, job in sets.items():
-            obj, terms, kp, st = _objective_set(job.scenarios, th, cfg, objective)
-            out[f"{label}/exact/{part}"] = table(
-                job.names, np.asarray(obj), {k: np.asarray(v) for k, v in terms.items()},
-                {k: np.asarray(v) for k, v in kp.items()}, np.asarray(st))
+    for (label, _, part, job), (obj, terms, kp, st) in zip(runs, parts, strict=True):
+        out[f"{label}/exact/{part}"] = table(job.names, obj, terms, kp, st)
     return out
 
 
