@@ -224,6 +224,27 @@ def test_a_sharded_program_round_trips(cache):
     assert _programs.STATS["loaded:test-sharded"] == loaded + 1
 
 
+class _Pair(eqx.Module):
+    a: jax.Array
+    b: jax.Array
+
+
+def test_an_output_structure_pickle_cannot_keep_is_not_stored(cache):
+    """An equinox Module's structure does not survive pickling (equinox's field sentinel comes
+    back as another object, and unflattening the loaded structure fails): such a program is
+    not written to the cache (reported once), and later calls trace it again instead of
+    failing."""
+    g = _programs.jit(lambda x: _Pair(x, 2 * x), "test-module-out")
+    x = jnp.arange(3.0)
+    with pytest.warns(RuntimeWarning, match="does not survive pickling"):
+        out = g(x)
+    assert isinstance(out, _Pair)
+    np.testing.assert_array_equal(np.asarray(out.b), [0.0, 2.0, 4.0])
+    assert not list(cache.glob("test-module-out-*"))
+    _programs.clear_memo()  # as a new process: nothing on disk, traced again
+    np.testing.assert_array_equal(np.asarray(g(x).b), [0.0, 2.0, 4.0])
+
+
 def _rows(batch, scale):
     """(a replicated total, per-row results split along the batch on two devices)."""
     rows = _devices.vmap_sharded(lambda r: jnp.cumsum(r) * scale, batch, shards=2)

@@ -23,8 +23,9 @@ cached on disk only when every static leaf has a `repr` that names its value (no
 **Enabling**: off unless an application entry point calls `enable(directory)` (the CLI does,
 through `enable_compilation_cache`, in `<compilation cache>/tvsjax-programs`);
 `PROGRAM_CACHE_ENV=0` keeps it off there. Everything that can go wrong with the cache (a
-program `jax.export` cannot serialise, such as one with host callbacks; an unreadable or
-corrupt entry; a directory that cannot be written) is reported once as a `RuntimeWarning` and
+program `jax.export` cannot serialise, such as one with host callbacks; an output structure
+that pickling does not keep, such as an equinox Module's; an unreadable or corrupt entry; a
+directory that cannot be written) is reported once as a `RuntimeWarning` and
 the call goes on without it, through `filter_jit`; errors of the traced function itself
 (`tvsjax.UserError` and the rest) are raised as they are. Entries are written atomically
 (temporary file and rename) and at most `KEEP` per program name are kept (the newest). An
@@ -254,6 +255,9 @@ def _store(path: Path, name: str, exported, out_tree, out_static) -> None:
     from tvsjax._io import atomic_write
 
     try:
+        if pickle.loads(pickle.dumps(out_tree)) != out_tree:  # equinox Modules do not
+            raise ValueError("the output structure does not survive pickling (return dicts, "
+                             "tuples or lists of arrays, not equinox Modules)")
         record = {"format": "tvsjax-program", "version": 1, "name": name,
                   "exported": bytes(exported.serialize()), "out_tree": out_tree,
                   "out_static": out_static}

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tvsjax import _programs
 from tvsjax import params as _params
 from tvsjax import simulate as _sim
 from tvsjax._io import save_figure
@@ -57,9 +58,14 @@ def knot_movement(cp0: ControllerParams, cp1: ControllerParams) -> dict[str, Any
     return out
 
 
-@eqx.filter_jit
-def _traces(scenarios, sim_config):
-    return jax.vmap(lambda s: _sim.simulate(s, sim_config))(scenarios).trace
+def _traces_impl(scenarios, sim_config):
+    trace = jax.vmap(lambda s: _sim.simulate(s, sim_config))(scenarios).trace
+    return {"t": trace.t, "r": trace.r, "r_ref": trace.r_ref}  # what the figure plots
+
+
+_traces = _programs.jit(_traces_impl, "tuner-traces")
+"""The before/after time series' closed loop; kept in the program cache between jobs where the
+entry point enabled it (`tvsjax._programs`; the CLI does), so a warm job does not trace it."""
 
 
 def figures(out_dir, history, cp0, cp1, held, sim_config):
@@ -105,11 +111,11 @@ def figures(out_dir, history, cp0, cp1, held, sim_config):
     axes = fig.subplots(n, 1, squeeze=False)
     for i in range(n):
         ax = axes[i, 0]
-        t = np.asarray(before.t[i])
-        ax.plot(t, np.asarray(before.r[i]), label="baseline r")
-        ax.plot(t, np.asarray(before.r_ref[i]), "--", lw=1, label="baseline r_ref")
-        ax.plot(t, np.asarray(after.r[i]), label="tuned r")
-        ax.plot(t, np.asarray(after.r_ref[i]), "--", lw=1, label="tuned r_ref")
+        t = np.asarray(before["t"][i])
+        ax.plot(t, np.asarray(before["r"][i]), label="baseline r")
+        ax.plot(t, np.asarray(before["r_ref"][i]), "--", lw=1, label="baseline r_ref")
+        ax.plot(t, np.asarray(after["r"][i]), label="tuned r")
+        ax.plot(t, np.asarray(after["r_ref"][i]), "--", lw=1, label="tuned r_ref")
         ax.set_title(held.names[i], fontsize=9)
         ax.set_ylabel("yaw rate [rad/s]")
         ax.grid(True, alpha=0.3)
