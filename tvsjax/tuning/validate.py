@@ -22,8 +22,12 @@ from tvsjax.tuning.step import apply_theta
 
 
 def take(tree, idx):
-    """Rows `idx` of every leaf (a sub-batch of scenarios)."""
-    return jax.tree.map(lambda a: a[np.asarray(idx)], tree)
+    """Rows `idx` of every leaf (a sub-batch of scenarios), as NumPy arrays. Gathered on the
+    host: an eager JAX gather per leaf cost ~0.7 ms each on the development VM, ~80 ms per
+    minibatch of the default job's 115 scenario leaves (a third of its step), and compiled one
+    small program per leaf shape; a jitted program reads the NumPy rows as it reads arrays."""
+    idx = np.asarray(idx)
+    return jax.tree.map(lambda a: np.asarray(a)[idx], tree)
 
 
 def chunks(n, size):
