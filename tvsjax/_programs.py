@@ -26,7 +26,8 @@ through `enable_compilation_cache`, in `<compilation cache>/tvsjax-programs`);
 program `jax.export` cannot serialise, such as one with host callbacks; an output structure
 that pickling does not keep, such as an equinox Module's; an unreadable or corrupt entry; a
 directory that cannot be written) is reported once as a `RuntimeWarning` and
-the call goes on without it, through `filter_jit`; errors of the traced function itself
+the call goes on without it (through `filter_jit`, or with the program exported in memory where
+only writing the entry failed); errors of the traced function itself
 (`tvsjax.UserError` and the rest) are raised as they are. Entries are written atomically
 (temporary file and rename) and at most `KEEP` per program name are kept (the newest). An
 entry holds the serialised `Exported` and the output structure (pickled: the cache is as

@@ -116,12 +116,13 @@ def validate_exact(spec, sets, best_theta, sim_config):
             for part, job in sets.items()]
     rows = [{k: np.broadcast_to(np.asarray(v), (len(job.names),) + np.shape(v))
              for k, v in th.items()} for _, th, _, job in runs]
-    batch, thetas = _stack([job.scenarios for *_, job in runs]), _stack(rows)
-    if batch is not None and thetas is not None:
-        results = jax.tree.map(np.asarray, _objective_set(batch, thetas, cfg, objective))
-        ends = np.cumsum([len(job.names) for *_, job in runs])
+    batch = _stack([job.scenarios for *_, job in runs])
+    if batch is not None:  # the θ rows stack always: `zero` has `best_theta`'s leaves
+        results = jax.tree.map(np.asarray, _objective_set(batch, _stack(rows), cfg, objective))
+        sizes = np.array([len(job.names) for *_, job in runs])
+        ends = np.cumsum(sizes)
         parts = [jax.tree.map(lambda a, s=s, e=e: a[s:e], results)
-                 for s, e in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True)]
+                 for s, e in zip(ends - sizes, ends, strict=True)]
     else:  # one program per set
         parts = [jax.tree.map(np.asarray, _objective_set(job.scenarios, row, cfg, objective))
                  for (*_, job), row in zip(runs, rows, strict=True)]
