@@ -299,6 +299,8 @@ SHARDED = textwrap.dedent(
     import json, sys
     import jax
     from tvsjax import sweep
+    from tvsjax._progress import enable_compilation_cache
+    enable_compilation_cache()  # this test process's cache (tests/conftest.py), as the CLI's
     assert len(jax.devices()) == 2, jax.devices()
     spec = sweep.parse_spec(json.loads(sys.argv[1]))
     res = {}
@@ -316,9 +318,13 @@ def test_sharded_equals_unsharded_in_subprocess(reference, tmp_path):
     # the same single-device program on each), so the table is bit-identical to the
     # single-device table of this process (ChunkRunner docstring: why not a partitioned one).
     # the caller's XLA flags are kept (conftest adds the CLI's code-generation default): the
-    # subprocess must compile with the same flags as this process for bit-identical tables
-    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+    # subprocess must compile with the same flags as this process for bit-identical tables.
+    # With the suite's two devices they are this process's flags exactly, so the subprocess
+    # loads the single-device program `runner` compiled from this process's compilation cache
+    # (JAX's cache key hashes XLA_FLAGS: a second copy of the device flag would miss it)
+    device_flag = "--xla_force_host_platform_device_count"
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(device_flag)]
+    env = dict(os.environ, XLA_FLAGS=" ".join([*flags, f"{device_flag}=2"]), JAX_PLATFORMS="cpu")
     proc = subprocess.run(
         [sys.executable, "-c", SHARDED, json.dumps(_doc(format="csv")), str(tmp_path)],
         env=env,
