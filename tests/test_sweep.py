@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import warnings
 from pathlib import Path
 
@@ -311,6 +312,45 @@ SHARDED = textwrap.dedent(
     print("RESULT" + json.dumps(res))
     """
 )
+
+
+class _FakeLowered:
+    """A stand-in for `jax.stages.Lowered`: `compile()` sleeps, records, returns or raises."""
+
+    def __init__(self, name, log, delay=0.0, fail=False):
+        self.name, self.log, self.delay, self.fail = name, log, delay, fail
+
+    def compile(self):
+        import threading
+        import time
+
+        time.sleep(self.delay)
+        self.log.append((self.name, threading.current_thread().name))
+        if self.fail:
+            raise RuntimeError(f"{self.name} failed")
+        return f"compiled {self.name}"
+
+
+def test_compile_all_keeps_the_order_and_waits_for_every_compile(monkeypatch):
+    from tvsjax.sweep import runner
+
+    monkeypatch.setattr(runner.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    log = []
+    lowered = [_FakeLowered("a", log, 0.2), _FakeLowered("b", log)]
+    assert runner.compile_all(lowered) == ["compiled a", "compiled b"]
+    assert [n for n, _ in log] == ["b", "a"]  # both ran at once: "b" finished first
+    assert all(t.startswith("tvsjax-compile") for _, t in log)
+    # a failure is raised after the compile still running has finished (none left behind)
+    log.clear()
+    with pytest.raises(RuntimeError, match="b failed"):
+        runner.compile_all([_FakeLowered("a", log, 0.3), _FakeLowered("b", log, fail=True)])
+    assert sorted(n for n, _ in log) == ["a", "b"]
+    # one core: one after the other, in this thread
+    monkeypatch.setattr(runner.os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    log.clear()
+    assert runner.compile_all([_FakeLowered("a", log), _FakeLowered("b", log)]) == [
+        "compiled a", "compiled b"]
+    assert [t for _, t in log] == [threading.current_thread().name] * 2
 
 
 def test_sharded_equals_unsharded_in_subprocess(reference, tmp_path):

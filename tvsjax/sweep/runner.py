@@ -5,8 +5,10 @@ by every chunk (and, one copy per device, by every device).
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -29,6 +31,31 @@ def apply_values(scenario, names: Sequence[str], values):
     for j, name in enumerate(names):
         scenario = _params.set(scenario, name, values[j])
     return scenario
+
+
+MAX_PARALLEL_COMPILES = 4
+"""Most XLA compiles `compile_all` runs at once: each takes about 1.4 cores and a few hundred
+MB while it runs (docs/timings.md, session 28)."""
+
+
+def compile_all(lowered: Sequence[Any]) -> list:
+    """`[l.compile() for l in lowered]`, the compiles run at the same time in threads (at most
+    `MAX_PARALLEL_COMPILES` and one per core): XLA's compile releases the GIL, and the
+    per-device programs of a `ChunkRunner` are the same program placed on different devices
+    (JAX's compilation cache keys CPU programs by device, so each compiles). Every thread is
+    waited for before this returns or raises: a process that exits while XLA compiles in
+    another thread aborts."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    workers = min(len(lowered), MAX_PARALLEL_COMPILES, cores or 1)
+    if workers <= 1:
+        return [low.compile() for low in lowered]
+    with ThreadPoolExecutor(workers, thread_name_prefix="tvsjax-compile") as pool:
+        futures = [pool.submit(low.compile) for low in lowered]
+        try:
+            return [f.result() for f in futures]
+        finally:
+            for f in futures:
+                f.cancel()  # not started yet: never run; running ones are joined on exit
 
 
 class ChunkRunner:
@@ -114,14 +141,14 @@ class ChunkRunner:
 
     def compile(self) -> float:
         """Compile (ahead of time, once per device) and return the compile time [s];
-        idempotent."""
+        idempotent. With several devices the programs are lowered one after the other (one
+        trace) and compiled at the same time (`compile_all`)."""
         if self._compiled is None:
             t0 = time.perf_counter()
             with float64_mode(self.x64):
                 zeros = np.zeros((self.size, len(self.names)))
-                self._compiled = [
-                    self._fn.lower(*self._args(zeros, i)).compile() for i in range(self.n_devices)
-                ]
+                lowered = [self._fn.lower(*self._args(zeros, i)) for i in range(self.n_devices)]
+                self._compiled = compile_all(lowered)
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 
