@@ -69,13 +69,15 @@ the same directory is refused. The run directory:
 
 Backends: `LocalBackend` runs the chunks in this process; with more than one JAX device (GPUs,
 or CPU devices forced by `XLA_FLAGS=--xla_force_host_platform_device_count=N` set by the
-caller) it runs one chunk per device in each call, the batch axis sharded over a 1-D
-`jax.sharding.Mesh` of the devices (`NamedSharding`); the table equals the one-device table to
-rounding (see `ChunkRunner`). `RayBackend` (optional extra
-`tvsjax[ray]`) starts long-lived actors with explicit `num_cpus` / `num_gpus`; each builds and
-compiles the chunk function once (with a persistent JAX compilation cache in its own process)
-and chunks are actor tasks with retries (`max_restarts`, `max_task_retries`); the driver writes
-the parts, so results land in the driver's run directory.
+caller) it runs one chunk per device in each call, each chunk placed whole on its device
+(`jax.sharding.SingleDeviceSharding`) and run by the same single-device program, compiled once
+per device, the compiles at the same time (`runner.compile_all`); the table is bit-identical
+to the one-device table (see `ChunkRunner`: why not one partitioned program). `RayBackend`
+(optional extra `tvsjax[ray]`) starts long-lived actors with explicit `num_cpus` /
+`num_gpus`; each builds and compiles the chunk function once (with a persistent JAX
+compilation cache in its own process) and chunks are actor tasks with retries
+(`max_restarts`, `max_task_retries`); the driver writes the parts, so results land in the
+driver's run directory.
 
 Autodiff (`sensitivities`): the Jacobian of the KPIs with respect to the parameters at one
 point, in one `jax.jacfwd` call (forward mode: one JVP per parameter, no stored residuals) when
