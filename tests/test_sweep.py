@@ -340,11 +340,12 @@ def test_compile_all_keeps_the_order_and_waits_for_every_compile(monkeypatch):
     assert runner.compile_all(lowered) == ["compiled a", "compiled b"]
     assert [n for n, _ in log] == ["b", "a"]  # both ran at once: "b" finished first
     assert all(t.startswith("tvsjax-compile") for _, t in log)
-    # a failure is raised after the compile still running has finished (none left behind)
+    # a failure is raised only after the compile still running has finished (none is left
+    # running in a thread): "a" fails at once, "b" takes 0.3 s
     log.clear()
-    with pytest.raises(RuntimeError, match="b failed"):
-        runner.compile_all([_FakeLowered("a", log, 0.3), _FakeLowered("b", log, fail=True)])
-    assert sorted(n for n, _ in log) == ["a", "b"]
+    with pytest.raises(RuntimeError, match="a failed"):
+        runner.compile_all([_FakeLowered("a", log, fail=True), _FakeLowered("b", log, 0.3)])
+    assert [n for n, _ in log] == ["a", "b"]
     # one core: one after the other, in this thread
     monkeypatch.setattr(runner.os, "sched_getaffinity", lambda pid: {0}, raising=False)
     log.clear()
