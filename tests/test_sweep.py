@@ -315,15 +315,22 @@ SHARDED = textwrap.dedent(
 
 
 class _FakeLowered:
-    """A stand-in for `jax.stages.Lowered`: `compile()` sleeps, records, returns or raises."""
+    """A stand-in for `jax.stages.Lowered`: `compile()` waits for `after` (an Event, if given),
+    sets `started`, sleeps, records (name, thread), then returns or raises."""
 
-    def __init__(self, name, log, delay=0.0, fail=False):
-        self.name, self.log, self.delay, self.fail = name, log, delay, fail
+    def __init__(self, name, log, delay=0.0, fail=False, after=None):
+        import threading
+
+        self.name, self.log, self.delay, self.fail, self.after = name, log, delay, fail, after
+        self.started = threading.Event()
 
     def compile(self):
         import threading
         import time
 
+        if self.after is not None:
+            assert self.after.wait(timeout=10)
+        self.started.set()
         time.sleep(self.delay)
         self.log.append((self.name, threading.current_thread().name))
         if self.fail:
@@ -336,15 +343,18 @@ def test_compile_all_keeps_the_order_and_waits_for_every_compile(monkeypatch):
 
     monkeypatch.setattr(runner.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     log = []
-    lowered = [_FakeLowered("a", log, 0.2), _FakeLowered("b", log)]
-    assert runner.compile_all(lowered) == ["compiled a", "compiled b"]
+    b = _FakeLowered("b", log)
+    # "a" runs only once "b" has started (one after the other, "a" would wait in vain)
+    assert runner.compile_all([_FakeLowered("a", log, 0.2, after=b.started), b]) == [
+        "compiled a", "compiled b"]
     assert [n for n, _ in log] == ["b", "a"]  # both ran at once: "b" finished first
     assert all(t.startswith("tvsjax-compile") for _, t in log)
     # a failure is raised only after the compile still running has finished (none is left
-    # running in a thread): "a" fails at once, "b" takes 0.3 s
+    # running in a thread): "b" starts and takes 0.3 s, "a" fails as soon as "b" has started
     log.clear()
+    b = _FakeLowered("b", log, 0.3)
     with pytest.raises(RuntimeError, match="a failed"):
-        runner.compile_all([_FakeLowered("a", log, fail=True), _FakeLowered("b", log, 0.3)])
+        runner.compile_all([_FakeLowered("a", log, fail=True, after=b.started), b])
     assert [n for n, _ in log] == ["a", "b"]
     # one core: one after the other, in this thread
     monkeypatch.setattr(runner.os, "sched_getaffinity", lambda pid: {0}, raising=False)
