@@ -319,13 +319,10 @@ class _FakeLowered:
     sets `started`, sleeps, records (name, thread), then returns or raises."""
 
     def __init__(self, name, log, delay=0.0, fail=False, after=None):
-        import threading
-
         self.name, self.log, self.delay, self.fail, self.after = name, log, delay, fail, after
         self.started = threading.Event()
 
     def compile(self):
-        import threading
         import time
 
         if self.after is not None:
