@@ -48,8 +48,8 @@ def run_batch(scenarios, sim_config, n: int, chunk: int | None = None, bar=None)
     from tvsjax.simulate import simulate_batch
 
     size = n if chunk is None else max(1, min(chunk, n))
-    if size < n:  # each chunk's rows gathered on the host: no eager gather program per leaf
-        scenarios = jax.device_get(scenarios)
+    if size < n:  # chunks gathered from host copies (NumPy, fetched once): no eager gather
+        scenarios = jax.device_get(scenarios)  # program per leaf; jit takes NumPy rows alike
     parts = []
     t0 = time.perf_counter()
     first = None
@@ -57,7 +57,6 @@ def run_batch(scenarios, sim_config, n: int, chunk: int | None = None, bar=None)
     for start in range(0, n, size):
         idx = np.minimum(np.arange(start, start + size), n - 1)
         part = scenarios if size == n else jax.tree.map(lambda a, idx=idx: a[idx], scenarios)
-        # (a NumPy gather where chunked; the jitted call takes NumPy rows as it takes arrays)
         res = simulate_batch(part, sim_config)
         host = jax.device_get((res.trace, res.kpis, res.status))
         valid = min(size, n - start)
