@@ -34,6 +34,18 @@ def test_bench_closed_loop_smoke(tmp_path):
     assert (tmp_path / "bench_closed_loop.json").exists()
 
 
+def test_bench_wheel_layout_smoke(tmp_path):
+    rep = _load("bench_wheel_layout").main(["--out", str(tmp_path), "--smoke"])
+    layouts = rep["runs"][0]["layouts"]
+    assert set(layouts) == {"vmap", "wheel-major", "constrained"}
+    for r in layouts.values():
+        assert r["best_s"] > 0
+        # the same operations on the same values, only stored in another order: equal up to
+        # float32 rounding of forces of ~1 kN (0 on the development VM)
+        assert r["max_abs_difference_from_vmap"] <= 1e-3
+    assert (tmp_path / "bench_wheel_layout.json").exists()
+
+
 def test_profile_closed_loop_smoke(tmp_path):
     # shares bench_closed_loop --smoke's compiled loop (same batch, duration and config)
     rep = _load("profile_closed_loop").main(["--out", str(tmp_path), "--smoke"])
