@@ -8,7 +8,8 @@ manoeuvre set (constant-velocity turns, step steer, skidpad, acceleration, braki
   second ("car-steps/s"; each period is `PlantParams.n_substeps` plant substeps, so plant
   steps/s is that times larger); on one device and, where there are several, split over all
   of them (`tvsjax.devices`; the script creates one CPU device per core as the `tvsjax`
-  command does, `--devices N` to choose), the two alternated in one run;
+  command does, `--devices N` to choose); every batch and device count is compiled first and
+  their repeats are alternated in one run (the best of the repeats is in the JSON too);
 - (a) the whole closed loop in NumPy (`experiments/numpy_closed_loop.py`: driver, controller,
   the allocator's closed-form solver, plant), vectorised over scenarios, in the SAME dtype as
   the JAX run, and the ratio JAX / NumPy of car-steps/s measured in this run; and the NumPy
@@ -76,27 +77,34 @@ def _time(fn, repeats):
 
 def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE, devices=(None,)):
     """`simulate_batch` at each batch, on each device count of `devices` (None = every local
-    device; 1 = one), the counts' repeats alternated so that machine drift hits them alike."""
+    device; 1 = one). Every (batch, device count) is compiled first, then their repeats are
+    alternated, so that machine drift hits them alike: the comparison across batches (is
+    4096 at least as fast per car-step as 1024?) is then made at the same moments, not minutes
+    apart (the development VM's speed wanders by 20-30 % over minutes, docs/timings.md)."""
     cfg = sim.SimConfig(duration=duration, allocation=allocation)
     out = []
+    scen, calls, first, results = {}, {}, {}, {}
     for b in batches:
-        sc = scenario_batch(b, duration)
+        scen[b] = sc = scenario_batch(b, duration)
+        for d in devices:
+            calls[b, d] = lambda sc=sc, d=d: sim.simulate_batch(sc, cfg, devices=d)
+    for key, fn in calls.items():
+        t0 = time.perf_counter()
+        results[key] = jax.block_until_ready(fn())
+        first[key] = time.perf_counter() - t0
+    runs = {key: [] for key in calls}
+    for _ in range(repeats):
+        for key, fn in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            runs[key].append(time.perf_counter() - t0)
+    for b in batches:
+        sc = scen[b]
         n_periods = sim.n_periods(cfg, float(sc.controller.period))
         steps = b * n_periods
-        calls = {d: (lambda sc=sc, d=d: sim.simulate_batch(sc, cfg, devices=d)) for d in devices}
-        first = {}
-        for d, fn in calls.items():
-            t0 = time.perf_counter()
-            res = jax.block_until_ready(fn())
-            first[d] = time.perf_counter() - t0
-        runs = {d: [] for d in devices}
-        for _ in range(repeats):
-            for d, fn in calls.items():
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn())
-                runs[d].append(time.perf_counter() - t0)
         for d in devices:
-            run_s = statistics.median(runs[d])
+            res = results[b, d]
+            run_s = statistics.median(runs[b, d])
             # the count simulate_batch uses (its own rule: batch 1 runs on one device)
             used = 1 if allocation == Allocation.EXACT else n_shards(b, exact=False)
             used = used if d is None else min(used, d)
@@ -104,8 +112,9 @@ def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE, 
                 "batch": b,
                 "devices": used,
                 "periods_per_scenario": n_periods,
-                "compile_s": max(first[d] - run_s, 0.0),
+                "compile_s": max(first[b, d] - run_s, 0.0),
                 "run_s": run_s,
+                "best_run_s": min(runs[b, d]),
                 "car_steps_per_s": steps / run_s,
                 "plant_steps_per_s": steps * int(sc.plant.n_substeps) / run_s,
                 "numerical_failures": int(np.sum(np.asarray(res.status) & sim.Status.NUMERICAL)),
