@@ -62,19 +62,6 @@ def scenario_batch(n: int, duration: float) -> sim.Scenario:
     return jax.tree.map(lambda a: a[idx], stacked)
 
 
-def _time(fn, repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        runs.append(time.perf_counter() - t0)
-    med = statistics.median(runs)
-    return max(first - med, 0.0), med
-
-
 def bench_jax(batches, duration, repeats, allocation=Allocation.DIFFERENTIABLE, devices=(None,)):
     """`simulate_batch` at each batch, on each device count of `devices` (None = every local
     device; 1 = one). Every (batch, device count) is compiled first, then their repeats are

@@ -23,11 +23,13 @@ file and joins every executed thunk to its instruction in the compiled HLO text 
   counts, in each kernel's function, the occurrences of a float vector type (`<8 x float>`,
   ...); a kernel without any ran as scalar code, one element at a time. Thunks that are not
   generated kernels (library calls: dots, sorts, copies, YNNPACK fusions) are counted apart.
-  XLA:CPU's loop emitter runs one loop over all elements of a fusion whose operands share its
-  layout; it nests one loop per dimension where they mix layouts (an operand stored
-  transposed, `{0,1}`, or as `[4, B]` next to `[B, 4]` ones) or where XLA split the fusion
-  over threads (`outer_dimension_partitions` in the HLO), and LLVM leaves a long body of the
-  innermost loop, 4 wheels long, scalar (docs/timings.md, session 29).
+  XLA:CPU's loop emitter runs one loop over all elements of a fusion whose operands all have
+  its own shape and layout, which LLVM vectorises along the batch; it nests one loop per
+  dimension where an operand differs (a per-car value broadcast along the wheels, an operand
+  stored transposed, `{0,1}`) or where XLA split the fusion over threads
+  (`outer_dimension_partitions` in the HLO), and LLVM then vectorises at most the innermost
+  loop, one car's 4 wheels, or leaves it scalar (docs/timings.md, sessions 29 and 30: with the
+  vmapped (batch, 4) arrays, the wheel-major (4, batch) layout is the faster one).
 
 `--program forward` profiles the forward closed loop instead: `simulate.simulate_batch` on
 `experiments/bench_closed_loop.py`'s mixed manoeuvre set of `--batch` scenarios × `--duration`

@@ -229,7 +229,8 @@ def test_as_float_of_host_values_compiles_nothing():
     compiled = []
 
     def count(event, duration, **kw):
-        compiled.append(event) if event.endswith("backend_compile_duration") else None
+        if event.endswith("backend_compile_duration"):
+            compiled.append(event)
 
     jax.monitoring.register_event_duration_secs_listener(count)
     try:
