@@ -16,6 +16,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from tvsjax._host import usable_cores  # noqa: E402
 from tvsjax._progress import CACHE_ENV, cache_switched_off, enable_compilation_cache  # noqa: E402
 from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults  # noqa: E402
 
@@ -76,8 +77,7 @@ core, so the suite scales with cores, but each worker peaks at ~3.5 GiB."""
 @pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook; absent with -p no:xdist
 def pytest_xdist_auto_num_workers(config):
     """`-n auto`: one worker per core this process may use, at most `MAX_WORKERS`."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, min(MAX_WORKERS, cores or 1))
+    return min(MAX_WORKERS, usable_cores())
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -6,7 +6,7 @@ The layers, lowest first (README, "Architecture"):
 
 0. foundation: `_errors`, `_io`, `_numerics`, `_param` (parameter fields with their unit and
    range), `_version`, `_progress`, `_programs` (compiled programs kept between processes),
-   `devices` (a batch split over the local devices), and
+   `_host` (the cores this process may use), `devices` (a batch split over the local devices), and
    `rundir` (the one run-directory protocol, used by the studies that write resumable runs and
    by the application);
 1. the car and its controller (PER's block diagram, one file per box) and the closed loop;
@@ -29,8 +29,8 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "tvsjax"
 
 LAYERS: dict[int, tuple[str, ...]] = {
-    0: ("_errors", "_io", "_numerics", "_param", "_version", "_progress", "_programs", "rundir",
-        "devices"),
+    0: ("_errors", "_io", "_numerics", "_param", "_version", "_progress", "_programs", "_host",
+        "rundir", "devices"),
     1: (
         "steering", "kinematics", "tire", "surface", "motor", "dynamics", "integrators",
         "controller", "allocator", "allocation", "traction", "estimation", "driver",

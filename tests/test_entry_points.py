@@ -65,6 +65,18 @@ def test_one_device_per_usable_core_by_default(dev_env):
     assert P.cpu_device_count() == P.MAX_CPU_DEVICES
 
 
+def test_usable_cores_follows_the_affinity_mask_else_the_cpu_count(monkeypatch):
+    from tvsjax._host import usable_cores
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {2, 5}, raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert usable_cores() == 2  # the mask (taskset, a container's CPU set), not the machine's 8
+    monkeypatch.delattr(os, "sched_getaffinity", raising=False)  # a platform without it
+    assert usable_cores() == 8
+    monkeypatch.setattr(os, "cpu_count", lambda: None)  # "undeterminable" (os.cpu_count docs)
+    assert usable_cores() == 1
+
+
 def test_device_count_from_the_environment_and_the_callers_flag_wins(dev_env):
     dev_env.setenv(P.CPU_DEVICES_ENV, "1")
     assert P.apply_cpu_devices() == 1

@@ -338,7 +338,7 @@ class _FakeLowered:
 def test_compile_all_keeps_the_order_and_waits_for_every_compile(monkeypatch):
     from tvsjax.sweep import runner
 
-    monkeypatch.setattr(runner.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     log = []
     b = _FakeLowered("b", log)
     # "a" runs only once "b" has started (one after the other, "a" would wait in vain)
@@ -354,7 +354,7 @@ def test_compile_all_keeps_the_order_and_waits_for_every_compile(monkeypatch):
         runner.compile_all([_FakeLowered("a", log, fail=True, after=b.started), b])
     assert [n for n, _ in log] == ["a", "b"]
     # one core: one after the other, in this thread
-    monkeypatch.setattr(runner.os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
     log.clear()
     assert runner.compile_all([_FakeLowered("a", log), _FakeLowered("b", log)]) == [
         "compiled a", "compiled b"]

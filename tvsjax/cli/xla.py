@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import os
 
+from tvsjax._host import usable_cores
+
 XLA_ENV = "TVSJAX_XLA_CPU_DEFAULTS"
 """Environment variable: "0"/"off" leaves XLA's CPU code generation at its defaults
 (`apply_xla_cpu_defaults`)."""
@@ -53,7 +55,7 @@ _DEVICE_FLAG = "--xla_force_host_platform_device_count"
 
 def cpu_device_count() -> int:
     """The CPU device count `apply_cpu_devices` asks for: `CPU_DEVICES_ENV` if set, else the
-    cores this process may run on (`os.sched_getaffinity`), at most `MAX_CPU_DEVICES`.
+    cores this process may run on (`tvsjax._host.usable_cores`), at most `MAX_CPU_DEVICES`.
     Raises ValueError for a value that is not a positive integer."""
     raw = os.environ.get(CPU_DEVICES_ENV, "").strip()
     if raw:
@@ -64,11 +66,7 @@ def cpu_device_count() -> int:
         if n < 1:
             raise ValueError(f"{CPU_DEVICES_ENV} must be a positive integer, got {raw!r}")
         return n
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, MAX_CPU_DEVICES))
+    return min(usable_cores(), MAX_CPU_DEVICES)
 
 
 def apply_cpu_devices(n: int | None = None) -> int:

@@ -5,7 +5,6 @@ by every chunk (and, one copy per device, by every device).
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -15,6 +14,7 @@ import numpy as np
 
 from tvsjax import config as _config
 from tvsjax import params as _params
+from tvsjax._host import usable_cores
 from tvsjax.sweep.spec import SweepSpec
 
 # --- the compiled chunk function -----------------------------------------------------------------
@@ -45,8 +45,7 @@ def compile_all(lowered: Sequence[Any]) -> list:
     (JAX's compilation cache keys CPU programs by device, so each compiles). Every thread is
     waited for before this returns or raises: a process that exits while XLA compiles in
     another thread aborts."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    workers = min(len(lowered), MAX_PARALLEL_COMPILES, cores or 1)
+    workers = min(len(lowered), MAX_PARALLEL_COMPILES, usable_cores())
     if workers <= 1:
         return [low.compile() for low in lowered]
     with ThreadPoolExecutor(workers, thread_name_prefix="tvsjax-compile") as pool:
