@@ -48,7 +48,6 @@ from tvsjax import simulate as sim
 from tvsjax._io import write_json
 from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults
 from tvsjax.controller import Allocation
-from tvsjax.devices import n_shards
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -140,9 +139,7 @@ def jax_rows(calls, first, runs, allocation):
     for (b, d), timed in calls.items():
         t_first, res = first[b, d]
         run_s = statistics.median(runs[b, d])
-        # the count simulate_batch uses (its own rule: batch 1 runs on one device)
-        used = 1 if allocation == Allocation.EXACT else n_shards(b, exact=False)
-        used = used if d is None else min(used, d)
+        used = sim.batch_devices(b, sim.SimConfig(allocation=allocation), d)
         steps = timed.steps
         row = {
             "batch": b,

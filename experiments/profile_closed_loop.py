@@ -61,7 +61,6 @@ from tvsjax import simulate as sim
 from tvsjax._io import write_json
 from tvsjax._numerics import safe_norm
 from tvsjax.cli.xla import apply_cpu_devices, apply_xla_cpu_defaults
-from tvsjax.devices import n_shards
 from tvsjax.kinematics import wheel_slip
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -385,7 +384,7 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
     for d in loop_devices:
         t_loop, busy = _time_and_busy(lambda s, d=d: sim.simulate_batch(s, cfg, devices=d),
                                       (sc,), max(1, repeats // 2))  # fmt: skip
-        used = 1 if d == 1 else n_shards(batch, exact=False)
+        used = sim.batch_devices(batch, cfg, d)
         full.append((used, t_loop / (batch * n_periods) * 1e6, busy))
     loop_cost = {"flops": None}
     if loop_cost_analysis:  # a second compilation of the loop, for XLA's own (undercounted) FLOPs

@@ -29,6 +29,21 @@ def test_shard_counts_on_two_devices(n, exact, expected):
     assert devices.n_shards(n, exact=exact) == expected
 
 
+def test_simulate_batch_device_count_on_two_devices():
+    # simulate.batch_devices, the count simulate_batch splits over (and the benchmarks report):
+    # n_shards of the padded split, capped by `devices`; the exact allocator on one device
+    from tvsjax import simulate as sim
+    from tvsjax.controller import Allocation
+
+    if jax.local_device_count() != 2:
+        pytest.skip("written for two devices")
+    cfg = sim.SimConfig()
+    assert [sim.batch_devices(n, cfg) for n in (1, 2, 3, 1024)] == [1, 2, 2, 2]
+    assert sim.batch_devices(1024, cfg, devices=1) == 1
+    assert sim.batch_devices(1024, cfg, devices=8) == 2
+    assert sim.batch_devices(1024, sim.SimConfig(allocation=Allocation.EXACT)) == 1
+
+
 def test_padding_repeats_the_last_element_and_unpad_drops_it():
     tree = {"a": jnp.arange(3.0), "b": jnp.arange(6).reshape(3, 2), "name": "x"}
     padded, n = devices.pad_batch(tree, 2)

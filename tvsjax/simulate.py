@@ -504,6 +504,17 @@ def patches_off_if_unused(config: SimConfig, *batches: Scenario) -> SimConfig:
     return config if used else dataclasses.replace(config, surface_patches=False)
 
 
+def batch_devices(n: int, config: SimConfig, devices: int | None = None) -> int:
+    """How many local devices `simulate_batch` splits a batch of `n` scenarios over: one with
+    the exact allocator (its host callbacks), else `devices.n_shards` (the fewest devices that
+    give each the shortest slice), at most `devices` (None = no limit). For callers that
+    report per-device rates (the benchmarks)."""
+    shards = 1 if config.allocation == Allocation.EXACT else _devices.n_shards(n, exact=False)
+    if devices is not None:
+        shards = max(1, min(shards, int(devices)))
+    return shards
+
+
 def simulate_batch(
     scenarios: Scenario, config: SimConfig | None = None, devices: int | None = None
 ) -> SimResult:
@@ -519,9 +530,7 @@ def simulate_batch(
     if config is None:
         config = SimConfig()
     n = _devices.batch_size(scenarios)
-    shards = 1 if config.allocation == Allocation.EXACT else _devices.n_shards(n, exact=False)
-    if devices is not None:
-        shards = max(1, min(shards, int(devices)))
+    shards = batch_devices(n, config, devices)
     chunk = chunk_size(n, config, shards)
     padded, n = _devices.pad_batch(scenarios, shards * max(chunk, 1))
     return _devices.unpad(_simulate_batch(padded, config, shards, chunk), n)
