@@ -44,6 +44,7 @@ import numpy as np
 from tvsjax import manoeuvres as man
 from tvsjax import params
 from tvsjax import simulate as sim
+from tvsjax.devices import take_rows
 
 PARAMS = (
     "controller.p_gain",
@@ -138,10 +139,6 @@ def make_functions(config: sim.SimConfig):
     return grad_fn, value_fn
 
 
-def _take(tree, idx):
-    return jax.tree.map(lambda a: a[np.asarray(idx)], tree)
-
-
 def _fd_plan(n_cases: int, hs) -> list[tuple[int, int, float]]:
     """(case, parameter, signed step) for every central pair, plus θ = 0 per case."""
     plan = [(c, 0, 0.0) for c in range(n_cases)]
@@ -162,7 +159,7 @@ def _evaluate_plan(value_fn, batch, kpi, plan, chunk=64):
         th = np.zeros((chunk, len(PARAMS)))
         for i, (_, p, h) in enumerate(part):
             th[i, p] = h
-        lv, act = value_fn(_take(batch, idx), jnp.asarray(th), jnp.asarray(kpi[idx]))
+        lv, act = value_fn(take_rows(batch, idx), jnp.asarray(th), jnp.asarray(kpi[idx]))
         losses.append(np.asarray(lv)[:m])
         actives.append(np.asarray(act)[:m])
     return np.concatenate(losses), np.concatenate(actives)

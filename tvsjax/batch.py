@@ -45,18 +45,17 @@ def run_batch(scenarios, sim_config, n: int, chunk: int | None = None, bar=None)
     scenario), so the batch compiles once. `bar`: an optional tqdm bar advanced per run."""
     import jax
 
+    from tvsjax.devices import take_rows
     from tvsjax.simulate import simulate_batch
 
     size = n if chunk is None else max(1, min(chunk, n))
-    if size < n:  # chunks gathered from host copies (NumPy, fetched once): no eager gather
-        scenarios = jax.device_get(scenarios)  # program per leaf; jit takes NumPy rows alike
     parts = []
     t0 = time.perf_counter()
     first = None
     n_chunks = 0
     for start in range(0, n, size):
         idx = np.minimum(np.arange(start, start + size), n - 1)
-        part = scenarios if size == n else jax.tree.map(lambda a, idx=idx: a[idx], scenarios)
+        part = scenarios if size == n else take_rows(scenarios, idx)  # host rows
         res = simulate_batch(part, sim_config)
         host = jax.device_get((res.trace, res.kpis, res.status))
         valid = min(size, n - start)

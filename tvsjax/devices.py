@@ -33,7 +33,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 __all__ = ["AXIS", "along_batch", "batch_size", "map_reduce_sharded", "map_sharded", "n_shards",
-           "pad_batch", "replicated", "uncommitted", "unpad", "vmap_sharded"]  # fmt: skip
+           "pad_batch", "replicated", "take_rows", "uncommitted", "unpad",
+           "vmap_sharded"]  # fmt: skip
 
 AXIS = "batch"
 """Name of the mesh axis a batch is split along."""
@@ -45,6 +46,18 @@ def batch_size(tree: Any) -> int:
     if len(sizes) != 1:
         raise ValueError(f"batched leaves must share one leading axis length, got {sorted(sizes)}")
     return sizes.pop()
+
+
+def take_rows(tree: Any, idx) -> Any:
+    """Rows `idx` of every array leaf (a sub-batch of scenarios), as NumPy arrays. Gathered on
+    the host: an eager JAX gather per leaf cost ~0.7 ms each on the development VM, ~80 ms per
+    minibatch of the default tuning job's 115 scenario leaves (a third of its step), and
+    compiled one small program per leaf shape; a jitted program reads the NumPy rows as it
+    reads arrays. On a GPU the batch is copied to the host once, not per call: a `jax.Array`
+    keeps the host copy `np.asarray` made (jax 0.10 `ArrayImpl._value`; a CPU array is a
+    view, no copy)."""
+    idx = np.asarray(idx)
+    return jax.tree.map(lambda a: np.asarray(a)[idx], tree)
 
 
 def n_shards(n: int, *, exact: bool) -> int:

@@ -37,6 +37,7 @@ The controller's tire fit can also be fitted ALONE against vehicle data with
 from __future__ import annotations
 
 from tvsjax import config as _config  # noqa: F401  (tests and notebooks use tune._config)
+from tvsjax.devices import take_rows as take
 from tvsjax.tiredata.vehicle import fit_controller_tire, vehicle_tire_data
 from tvsjax.tuning.errors import CheckpointExists, Interrupted, NothingToResume
 from tvsjax.tuning.loop import TuneResult, run
@@ -63,7 +64,7 @@ from tvsjax.tuning.step import (
     make_step,
     sharpness_at,
 )
-from tvsjax.tuning.validate import evaluate, take
+from tvsjax.tuning.validate import evaluate
 
 _take = take  # the name earlier versions (and tests) use
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tvsjax import config as _config
+from tvsjax import devices as _devices
 from tvsjax import simulate as _sim
 from tvsjax._errors import UserError
 from tvsjax._io import write_json, write_text
@@ -134,7 +135,7 @@ def run(spec: TuneSpec, out_dir, *, resume: bool = False, progress: bool = True,
             (tqdm.write(msg, file=sys.stderr) if progress else print(msg, file=sys.stderr))
         t_call = time.perf_counter()
         theta, opt_state, loss, _, finite = step_fn(
-            theta, opt_state, _val.take(train.scenarios, idx), jnp.ones(batch),
+            theta, opt_state, _devices.take_rows(train.scenarios, idx), jnp.ones(batch),
             sharpness_at(tune, step), True)
         step += 1
         rec = {"step": step, "loss": _finite(loss), "sharpness": sharpness_at(tune, step - 1),

@@ -72,7 +72,7 @@ def figures(out_dir, history, cp0, cp1, held, sim_config):
     """loss_history.png, spline.png and timeseries_before_after.png in `out_dir`."""
     from matplotlib.figure import Figure
 
-    from tvsjax.tuning.validate import take
+    from tvsjax.devices import take_rows
 
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
@@ -102,7 +102,7 @@ def figures(out_dir, history, cp0, cp1, held, sim_config):
     save_figure(fig, os.path.join(out_dir, "spline.png"), dpi=110)
 
     n = min(2, len(held.names))
-    sc = take(held.scenarios, np.arange(n))
+    sc = take_rows(held.scenarios, np.arange(n))
     before = _traces(sc, sim_config)
     tuned = eqx.tree_at(lambda s: s.controller, sc,
                         jax.tree.map(lambda a: jnp.stack([a] * n), cp1))

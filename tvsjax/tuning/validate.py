@@ -15,21 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tvsjax import devices as _devices
 from tvsjax import simulate as _sim
 from tvsjax.controller import Allocation
 from tvsjax.tuning import objective as _obj
 from tvsjax.tuning.step import apply_theta
-
-
-def take(tree, idx):
-    """Rows `idx` of every leaf (a sub-batch of scenarios), as NumPy arrays. Gathered on the
-    host: an eager JAX gather per leaf cost ~0.7 ms each on the development VM, ~80 ms per
-    minibatch of the default job's 115 scenario leaves (a third of its step), and compiled one
-    small program per leaf shape; a jitted program reads the NumPy rows as it reads arrays.
-    On a GPU the set is copied to the host once, not per call: a `jax.Array` keeps the host
-    copy `np.asarray` made (jax 0.10 `ArrayImpl._value`; a CPU array is a view, no copy)."""
-    idx = np.asarray(idx)
-    return jax.tree.map(lambda a: np.asarray(a)[idx], tree)
 
 
 def chunks(n, size):
@@ -47,8 +37,8 @@ def evaluate(step, theta, opt_state, scenarios, n, batch):
     """(objective, terms, KPIs, status) per scenario of a whole set (NumPy), hard clip."""
     objs, terms, kpis, statuses = [], [], [], []
     for idx, wts in chunks(n, batch):
-        _, _, _, aux, _ = step(theta, opt_state, take(scenarios, idx), jnp.asarray(wts), 0.0,
-                               False)
+        part = _devices.take_rows(scenarios, idx)
+        _, _, _, aux, _ = step(theta, opt_state, part, jnp.asarray(wts), 0.0, False)
         keep = wts > 0
         objs.append(np.asarray(aux["objective"])[keep])
         terms.append({k: np.asarray(v)[keep] for k, v in aux["terms"].items()})
