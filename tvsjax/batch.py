@@ -98,6 +98,7 @@ def run_job(cfg, *, compare_baseline=False, chunk=None, progress=True) -> JobRes
 
     from tvsjax import config as _cfg
     from tvsjax.controller import Allocation
+    from tvsjax.simulate import patches_off_if_unused
 
     if compare_baseline and cfg.simulation.allocation == BASELINE:
         raise UserError(
@@ -109,9 +110,12 @@ def run_job(cfg, *, compare_baseline=False, chunk=None, progress=True) -> JobRes
         t0 = time.perf_counter()
         job = _cfg.build_job(cfg)
         build_s = time.perf_counter() - t0
-        configs = [job.sim_config]
+        # no road patch coverage where no scenario uses a patch: the same values, ~6 % less
+        # time (docs/timings.md, session 33); one decision for the job, so one program
+        sim_config = patches_off_if_unused(job.sim_config, job.scenarios)
+        configs = [sim_config]
         if compare_baseline:
-            configs.append(dataclasses.replace(job.sim_config, allocation=Allocation.EQUAL))
+            configs.append(dataclasses.replace(sim_config, allocation=Allocation.EQUAL))
         n = len(job.names)
         results = []
         with tqdm(total=n * len(configs), unit="run", desc="simulate", disable=not progress) as bar:

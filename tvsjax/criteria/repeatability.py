@@ -101,6 +101,7 @@ def study(
         ]
     )
     cfg = sim.SimConfig(duration=dur) if sim_config is None else sim_config
+    cfg = sim.patches_off_if_unused(cfg, scs)  # the same values, a cheaper program
     progress(f"simulating {len(ms)} runs of {dur:.1f} s ...")
     t0 = time.perf_counter()
     res = jax.block_until_ready(sim.simulate_batch(scs, cfg))
