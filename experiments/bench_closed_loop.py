@@ -4,11 +4,12 @@ Reports, on this machine, for batches of B scenarios (default 1, 64, 1024, 4096)
 manoeuvre set (constant-velocity turns, step steer, skidpad, acceleration, braking):
 
 - compile time (first call) and run time (median of repeats, `block_until_ready`) of
-  `simulate_batch` with the differentiable allocator, as controller periods × scenarios per
-  second ("car-steps/s"; each period is `PlantParams.n_substeps` plant substeps, so plant
-  steps/s is that times larger); on one device and, where there are several, split over all
-  of them (`tvsjax.devices`; the script creates one CPU device per core as the `tvsjax`
-  command does, `--devices N` to choose);
+  `simulate_batch` with the differentiable allocator (and, as `tvsjax simulate` and the tuner
+  run it, without the road patch coverage that no scenario here uses), as controller periods
+  × scenarios per second ("car-steps/s"; each period is `PlantParams.n_substeps` plant
+  substeps, so plant steps/s is that times larger); on one device and, where there are
+  several, split over all of them (`tvsjax.devices`; the script creates one CPU device per
+  core as the `tvsjax` command does, `--devices N` to choose);
 - (a) the whole closed loop in NumPy (`experiments/numpy_closed_loop.py`: driver, controller,
   the allocator's closed-form solver, plant), vectorised over scenarios, in the SAME dtype as
   the JAX run, and the ratio JAX / NumPy of car-steps/s measured in this run; and the NumPy
@@ -116,14 +117,16 @@ def _band(r: dict) -> str:
 def jax_calls(batches, duration, allocation=Allocation.DIFFERENTIABLE, devices=(None,)):
     """`simulate_batch` at each batch on each device count of `devices` (None = every local
     device; 1 = one), each compiled (and run) once here. Returns ({(b, d): Timed}, {(b, d):
-    (first call seconds, result)})."""
-    cfg = sim.SimConfig(duration=duration, allocation=allocation)
+    (first call seconds, result)}). The settings are `tvsjax simulate`'s and the tuner's: no
+    road patch coverage, since no scenario uses a patch (`simulate.patches_off_if_unused`;
+    the NumPy loop has no patches either, so both do the same work)."""
     calls, first = {}, {}
     for b in batches:
         sc = scenario_batch(b, duration)
+        cfg = sim.patches_off_if_unused(sim.SimConfig(duration=duration, allocation=allocation), sc)
         steps = b * sim.n_periods(cfg, float(sc.controller.period))
         for d in devices:
-            def call(sc=sc, d=d):
+            def call(sc=sc, cfg=cfg, d=d):
                 return jax.block_until_ready(sim.simulate_batch(sc, cfg, devices=d))
 
             t0 = time.perf_counter()

@@ -6,7 +6,8 @@ Reports, on the default JAX device:
 - closed-loop car-steps/s of `simulate_batch` (differentiable allocator, the benchmark's mixed
   manoeuvre set, `--duration` seconds) for each batch in `--batches` (default 1e4, 1e5, 1e6);
   batches above `--chunk` scenarios run as several calls of one compiled chunk (the trace of a
-  1e6 batch would not fit), the time covers all chunks;
+  1e6 batch would not fit), the time covers all chunks; the settings are
+  `experiments/bench_closed_loop.py`'s (no road patch coverage: no scenario uses a patch);
 - the tuner's loss-and-gradient step (`tvsjax.tune.make_loss`, reverse mode through the
   checkpointed loop) at `--tune-batch` x `--tune-duration` (default 4096 x 10 s): compile+first
   call, step time, and the forward simulation of the same batch for the gradient/forward ratio
@@ -68,12 +69,12 @@ def device_memory() -> dict:
 
 def bench_batches(batches, duration, chunk, repeats):
     bench = _bench_module()
-    cfg = sim.SimConfig(duration=duration)
     rows = []
     for b in batches:
         size = min(b, chunk)
         n_chunks = -(-b // size)
         sc = bench.scenario_batch(size, duration)
+        cfg = sim.patches_off_if_unused(sim.SimConfig(duration=duration), sc)  # bench_closed_loop's
         n_periods = sim.n_periods(cfg, float(sc.controller.period))
         compiling("closed-loop simulation", size)
         t0 = time.perf_counter()
@@ -107,6 +108,7 @@ def bench_tuning(batch, duration, repeats, save_substeps=None):
     bench = _bench_module()
     sc = bench.scenario_batch(batch, duration)
     cfg = sim.SimConfig(duration=duration, save_substeps=save_substeps)
+    cfg = sim.patches_off_if_unused(cfg, sc)  # the tuner's choice (tvsjax.tuning.loop)
     spec = tune.default_spec()
     f = tune.make_loss(spec, cfg)
     cp0 = jax.tree.map(lambda a: a[0], sc.controller)

@@ -4,7 +4,7 @@ A "car-step" is one controller period (15 ms) of one scenario: driver, controlle
 reference, PI, tire estimates, bounds, allocator), plant (`PlantParams.n_substeps` implicit
 substeps) and the KPI share of the run. Each stage is jitted ALONE, vmapped over the batch, on
 representative inputs (the state of a short closed-loop run of the benchmark's mixed manoeuvre
-set), and
+set, with the benchmark's settings: no road patch uses, so no patch coverage), and
 
 - FLOPs and bytes come from XLA's cost analysis of that stage (one call, so no scan body is
   counted once for many trips): the plant step's count is the substep's (as the step's scan
@@ -192,7 +192,9 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
     lscpu, `cpu_peak_gflops`)."""
     bench = _load("bench_closed_loop")
     sc = bench.scenario_batch(batch, duration)
-    cfg = sim.SimConfig(duration=duration)
+    # the tuner's settings: no road patch coverage where no scenario uses a patch (none here)
+    cfg = sim.patches_off_if_unused(sim.SimConfig(duration=duration), sc)
+    patches = cfg.surface_patches
     period = float(sc.controller.period)
     n_periods = sim.n_periods(cfg, period)
     res = sim.simulate_batch(sc, cfg)  # the benchmark's compiled loop (shared jit cache)
@@ -291,12 +293,12 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
     # one substep as the step's scan body runs it: from the loads carried in (computed at the
     # end of the previous substep) to the new state and the next substep's loads
     # (`dynamics.SubstepLoads`)
-    loads0 = jax.jit(jax.vmap(dyn.substep_loads))(pp, ps)
+    loads0 = jax.jit(jax.vmap(lambda p, st: dyn.substep_loads(p, st, patches)))(pp, ps)
 
     def sub(p, st, ang, tq, bp, loads):
         inp = dyn.PlantInput(steer=0.0, torque=tq, brake=bp)  # the steer enters through ang
         new, extra = dyn.substep(p, st, inp, ang, h, loads)
-        return new, extra, dyn.substep_loads(p, new)
+        return new, extra, dyn.substep_loads(p, new, patches)
 
     sub_row = _stage(
         f"plant: one substep (x{n_sub})",
@@ -317,7 +319,7 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
     w4, ps1, extra1 = jax.jit(jax.vmap(sub_out))(pp, ps, angles, torque, brake_p)
 
     def step_own(p, st, new, ex, w):
-        return dyn.substep_loads(p, st), dyn.step_output(p, st, new, ex, w, period)
+        return dyn.substep_loads(p, st, patches), dyn.step_output(p, st, new, ex, w, period)
 
     out_row = _stage(
         "plant: first substep's loads + end-of-step outputs",
@@ -329,7 +331,8 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
     )
 
     def plant_step(p, st, sw, tq, bp):
-        return dyn.step(p, st, dyn.PlantInput(steer=sw, torque=tq, brake=bp), period)
+        inp = dyn.PlantInput(steer=sw, torque=tq, brake=bp)
+        return dyn.step(p, st, inp, period, patches=patches)
 
     plant_row = _stage(
         "plant: whole step (timed; FLOPs of the substep scan counted once)",

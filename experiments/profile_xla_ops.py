@@ -33,7 +33,8 @@ file and joins every executed thunk to its instruction in the compiled HLO text 
 
 `--program forward` profiles the forward closed loop instead: `simulate.simulate_batch` on
 `experiments/bench_closed_loop.py`'s mixed manoeuvre set of `--batch` scenarios × `--duration`
-s, with the simulator's default settings (patch coverage kept, as `tvsjax simulate` runs it);
+s, with its settings (no road patch coverage: no scenario uses a patch, as `tvsjax simulate`
+and the tuner decide, `simulate.patches_off_if_unused`);
 there is no reverse pass, so the phase `forward` marks only the plant's own forward-mode
 tangents (`dynamics.linearise`) and the rest is `other`: read it by source line.
 
@@ -270,9 +271,9 @@ def forward_call(batch: int, duration: float):
     from tvsjax import simulate
 
     bench = _sibling("bench_closed_loop")
-    cfg = simulate.SimConfig(duration=duration)
-    return jax.jit(lambda sc: simulate.simulate_batch(sc, cfg, devices=1)), (
-        bench.scenario_batch(batch, duration),)
+    sc = bench.scenario_batch(batch, duration)
+    cfg = simulate.patches_off_if_unused(simulate.SimConfig(duration=duration), sc)
+    return jax.jit(lambda sc: simulate.simulate_batch(sc, cfg, devices=1)), (sc,)
 
 
 def _sibling(name: str):
