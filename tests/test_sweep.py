@@ -72,6 +72,23 @@ def runner(spec):
     return r
 
 
+def test_runner_skips_the_patch_coverage_only_where_no_patch_can_be_in_use(spec, runner):
+    # the job's surface has no patch and mu_road/p_gain cannot make one: coverage off (the same
+    # values, simulate.patches_off_if_unused); a swept patch box or edge keeps it on
+    from tvsjax import config
+
+    assert config.build_job(spec.job).sim_config.surface_patches is True  # the job's setting
+    assert runner.sim_config.surface_patches is False
+    doc = _doc()
+    doc["parameter"].append({"name": "plant.surface.edge", "min": 0.1, "max": 1.0})
+    moved = sweep.ChunkRunner.from_spec(sweep.parse_spec(doc, source="test"))
+    assert moved.sim_config.surface_patches is True
+    from tvsjax.sweep.runner import moves_patches
+
+    assert moves_patches(["plant.mass", "plant.surface.patch_box[0]"])
+    assert not moves_patches(["plant.mass", "plant.surface.patch_mu[0]", "controller.p_gain"])
+
+
 @pytest.fixture(scope="module")
 def reference(spec, runner, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "sweep"

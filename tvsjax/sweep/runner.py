@@ -57,6 +57,16 @@ def compile_all(lowered: Sequence[Any]) -> list:
                 f.cancel()  # not started yet: never run; running ones are joined on exit
 
 
+PATCH_GEOMETRY = ("patch_box", "edge")
+"""`Surface` fields that decide whether a road patch slot is in use (`surface.patches_in_use`)."""
+
+
+def moves_patches(names: Sequence[str]) -> bool:
+    """Whether a swept parameter name can change which road patch slots are in use: a name
+    with a `PATCH_GEOMETRY` component ("plant.surface.patch_box[0]", "plant.surface.edge")."""
+    return any(part.split("[")[0] in PATCH_GEOMETRY for n in names for part in n.split("."))
+
+
 class ChunkRunner:
     """Simulate chunks of design points with ONE compiled program.
 
@@ -116,15 +126,23 @@ class ChunkRunner:
 
     @classmethod
     def from_spec(cls, spec: SweepSpec, *, devices=None) -> ChunkRunner:
+        """The runner of a sweep spec: its job's first scenario as the base, its job's
+        simulation settings, but without the road patch coverage where the base uses no patch
+        and no swept name can move one (`moves_patches`): the same KPIs bit for bit, ~6 % less
+        time (`simulate.patches_off_if_unused`; a design point that does use a patch is then
+        flagged INVALID_INPUT rather than run without it, `SimConfig.surface_patches`)."""
         x64 = spec.job.simulation.x64
         with float64_mode(x64):
             job = _config.build_job(spec.job)
             import jax
 
+            from tvsjax.simulate import patches_off_if_unused
+
             base = jax.tree.map(lambda a: a[0], job.scenarios)
-        return cls(
-            base, job.sim_config, spec.names, spec.kpis, spec.chunk, devices=devices, x64=x64
-        )
+            sim_config = job.sim_config
+            if not moves_patches(spec.names):
+                sim_config = patches_off_if_unused(sim_config, base)
+        return cls(base, sim_config, spec.names, spec.kpis, spec.chunk, devices=devices, x64=x64)
 
     def _args(self, values: np.ndarray, device: int = 0):
         import jax
