@@ -310,7 +310,6 @@ KEY_SCRIPT = textwrap.dedent("""
     from tvsjax import _programs, config
     from tvsjax import devices
     from tvsjax.tuning import step as S
-    from tvsjax.tuning import validate as V
     spec = small_spec()
     job = config.build_job(spec.train)
     cp0 = jax.tree.map(lambda a: a[0], job.scenarios.controller)
@@ -319,7 +318,7 @@ KEY_SCRIPT = textwrap.dedent("""
     objective, robust = S._static(spec)
     items = tuple(sorted(spec.tune.items()))
     b = spec.tune["batch_size"]
-    sc = V.take(job.scenarios, np.arange(b))
+    sc = devices.take_rows(job.scenarios, np.arange(b))
     a = devices.uncommitted((theta, opt.init(theta)))
     fargs = (a[0], sc, jnp.ones(b), jnp.asarray(0.0), job.sim_config, objective, robust)
     split = _programs.signature(fargs)  # the two-program step's keys (S.splits)
