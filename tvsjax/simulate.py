@@ -168,9 +168,12 @@ class SimConfig(eqx.Module):
       (`surface.patches_in_use`): the plant then skips the patches' coverage
       (`dynamics.step(..., patches=False)`): the same forward values bit for bit, gradients
       equal to float rounding (~1e-6 relative) and ~16 % cheaper for the default tuner's
-      step (docs/timings.md, session 22). The tuner sets it from its training and
-      held-out sets (`patches_off_if_unused`); default True. A scenario that does use a patch
-      under False gets `Status.INVALID_INPUT` (NaN KPIs) instead of silently losing it.
+      step (docs/timings.md, session 22), ~6 % for the forward loop (session 33). The tuner
+      sets it from its training and held-out sets (`patches_off_if_unused`), as do `tvsjax
+      simulate` (`batch.run_job`), the sensitivity study, sweeps (unless a swept name moves a
+      patch, `sweep.runner.moves_patches`) and the criteria programme; default True. A
+      scenario that does use a patch under False gets `Status.INVALID_INPUT` (NaN KPIs)
+      instead of silently losing it.
     """
 
     duration: float = eqx.field(static=True, default=10.0)
