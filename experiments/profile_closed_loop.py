@@ -4,7 +4,8 @@ A "car-step" is one controller period (15 ms) of one scenario: driver, controlle
 reference, PI, tire estimates, bounds, allocator), plant (`PlantParams.n_substeps` implicit
 substeps) and the KPI share of the run. Each stage is jitted ALONE, vmapped over the batch, on
 representative inputs (the state of a short closed-loop run of the benchmark's mixed manoeuvre
-set, with the benchmark's settings: no road patch uses, so no patch coverage), and
+set, with the benchmark's settings: no scenario uses a road patch, so the loop and the plant
+stages run without the patch coverage, as `tvsjax simulate` and the tuner do), and
 
 - FLOPs and bytes come from XLA's cost analysis of that stage (one call, so no scan body is
   counted once for many trips): the plant step's count is the substep's (as the step's scan
