@@ -117,9 +117,10 @@ def _band(r: dict) -> str:
 def jax_calls(batches, duration, allocation=Allocation.DIFFERENTIABLE, devices=(None,)):
     """`simulate_batch` at each batch on each device count of `devices` (None = every local
     device; 1 = one), each compiled (and run) once here. Returns ({(b, d): Timed}, {(b, d):
-    (first call seconds, result)}). The settings are `tvsjax simulate`'s and the tuner's: no
-    road patch coverage, since no scenario uses a patch (`simulate.patches_off_if_unused`;
-    the NumPy loop has no patches either, so both do the same work)."""
+    (first call seconds, result, devices it ran on)}). The settings are `tvsjax simulate`'s
+    and the tuner's: no road patch coverage, since no scenario uses a patch
+    (`simulate.patches_off_if_unused`; the NumPy loop has no patches either, so both do the
+    same work)."""
     calls, first = {}, {}
     for b in batches:
         sc = scenario_batch(b, duration)
@@ -131,7 +132,7 @@ def jax_calls(batches, duration, allocation=Allocation.DIFFERENTIABLE, devices=(
 
             t0 = time.perf_counter()
             res = call()
-            first[b, d] = (time.perf_counter() - t0, res)
+            first[b, d] = (time.perf_counter() - t0, res, sim.batch_devices(b, cfg, d))
             calls[b, d] = Timed(call, steps, int(sc.plant.n_substeps))
     return calls, first
 
@@ -140,9 +141,8 @@ def jax_rows(calls, first, runs, allocation):
     """The benchmark's rows (and printed lines) of `jax_calls`' programs timed in `runs`."""
     out = []
     for (b, d), timed in calls.items():
-        t_first, res = first[b, d]
+        t_first, res, used = first[b, d]
         run_s = statistics.median(runs[b, d])
-        used = sim.batch_devices(b, sim.SimConfig(allocation=allocation), d)
         steps = timed.steps
         row = {
             "batch": b,
