@@ -30,11 +30,18 @@ stages run without the patch coverage, as `tvsjax simulate` and the tuner do), a
   several, on all of them as `simulate_batch` runs by default (the issue's target: the whole
   CPU's peak). The script makes one CPU device per core with the `tvsjax` command's XLA code
   generation, as experiments/bench_closed_loop.py does (`--devices N` to choose).
+- the measured peak (`experiments/fma_peak.py`, where a C compiler is found; `--no-measure-peak`
+  skips it): a compiled kernel of independent vector FMAs on one thread per core, run before
+  the loop is timed. The formula's clock is lscpu's (BogoMIPS / 2, the base clock, on a VM
+  that reports no maximum), and the cores may run faster under load: on session 35's Zen 5
+  VM the kernel reached 341-433 GFLOP/s against the formula's 332. Each full-loop row gives
+  its share of both; the larger peak gives the stricter share.
 
 The machine is shared and noisy: compare only numbers from the same run.
 
     python experiments/profile_closed_loop.py [--batch 1024] [--duration 1.0] [--repeats 5]
-        [--devices N] [--peak-gflops G] [--out runs/profile_closed_loop] [--smoke]
+        [--devices N] [--peak-gflops G] [--no-measure-peak] [--out runs/profile_closed_loop]
+        [--smoke]
 """
 
 from __future__ import annotations
@@ -186,11 +193,13 @@ def _stage(name, f, args, batch, repeats, scale=1.0, carried=None, iters=8):
 
 
 def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool = True,
-            loop_devices=(None,), peak_gflops: float | None = None):
+            loop_devices=(None,), peak_gflops: float | None = None,
+            measured_peak: dict | None = None):
     """The report (module docstring): every stage timed on one device, the full loop on each
     device count of `loop_devices` (1 = one device, None = all; the first is the one compared
     with the stages' sum), FLOP shares against `peak_gflops` (the whole CPU's; None: from
-    lscpu, `cpu_peak_gflops`)."""
+    lscpu, `cpu_peak_gflops`) and against `measured_peak` (`fma_peak.measure`'s report, or
+    None)."""
     bench = _load("bench_closed_loop")
     sc = bench.scenario_batch(batch, duration)
     # the tuner's settings: no road patch coverage where no scenario uses a patch (none here)
@@ -398,6 +407,7 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
     total = {k: sum(r[k] for r in rows) for k in ("flops", "transcendentals", "bytes", "time_us")}
     peak, cores, why = cpu_peak_gflops() if peak_gflops is None else (
         peak_gflops, os.cpu_count() or 1, "given (--peak-gflops)")  # fmt: skip
+    measured = measured_peak["gflops"] if measured_peak else None
     loops = []
     for used, us, busy in full:
         rate = 1e6 / us
@@ -413,6 +423,7 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
             "cores_busy": busy,
             "fraction_of_peak": achieved / peak if peak > 0 else None,  # None: no peak known
             "fraction_of_peak_of_busy_cores": achieved / peak_busy if peak_busy > 0 else None,
+            "fraction_of_measured_peak": achieved / measured if measured else None,
         })  # fmt: skip
     best = max(loops, key=lambda r: r["devices"])
     return {
@@ -437,6 +448,7 @@ def profile(batch: int, duration: float, repeats: int, loop_cost_analysis: bool 
         "assumed_peak_gflops": peak,
         "cores": cores,
         "peak_basis": why,
+        "measured_peak": measured_peak,
         "fraction_of_peak": best["fraction_of_peak"],
         "any_stage_has_loop": any(r["has_loop"] for r in rows),
     }
@@ -470,6 +482,9 @@ def print_table(rep):
         f"alone {rep['plant_substep_alone']['time_us']:.3f} us"
     )
     print(f"assumed peak {rep['assumed_peak_gflops']:.0f} GFLOP/s ({rep['peak_basis']})")
+    mp = rep["measured_peak"]
+    print(f"measured peak {mp['gflops']:.0f} GFLOP/s ({mp['basis']})" if mp
+          else "measured peak: not measured (no C compiler, or --no-measure-peak)")
     for r in rep["full_loop_by_devices"]:
         print(
             f"full loop on {r['devices']} device(s): {r['time_us_per_car_step']:.3f} us/car-step"
@@ -477,6 +492,8 @@ def print_table(rep):
             f"achieved {r['achieved_gflops']:.2f} GFLOP/s = "
             f"{100 * (r['fraction_of_peak'] or 0):.2f} % of the peak, "
             f"{100 * (r['fraction_of_peak_of_busy_cores'] or 0):.2f} % of the busy cores' peak"
+            + (f", {100 * r['fraction_of_measured_peak']:.2f} % of the measured peak"
+               if r["fraction_of_measured_peak"] else "")
         )
 
 
@@ -493,6 +510,9 @@ def main(argv=None):
     )  # fmt: skip
     ap.add_argument("--peak-gflops", type=float, default=None,
                     help="the whole CPU's fp32 peak to compare with (default: from lscpu)")
+    ap.add_argument("--no-measure-peak", dest="measure_peak", action="store_false",
+                    help="skip the measured FMA peak (experiments/fma_peak.py, which needs a C "
+                    "compiler)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes (the test suite runs this)")
     args = ap.parse_args(argv)
     if args.smoke:  # the shapes of bench_closed_loop.py --smoke (one compiled loop for both)
@@ -504,8 +524,14 @@ def main(argv=None):
     # one device and all of them (the smoke run: all of them only, bench_closed_loop.py
     # --smoke's one compiled loop)
     loop_devices = (1, None) if jax.local_device_count() > 1 and not args.smoke else (None,)
+    # the FMA kernel before any JAX work, while the machine runs nothing else of ours
+    measured = None
+    if args.measure_peak:
+        measured = _load("fma_peak").measure(seconds=0.05 if args.smoke else 0.5,
+                                             repeats=1 if args.smoke else 3)  # fmt: skip
     rep = profile(args.batch, args.duration, args.repeats, loop_cost_analysis=not args.smoke,
-                  loop_devices=loop_devices, peak_gflops=args.peak_gflops)  # fmt: skip
+                  loop_devices=loop_devices, peak_gflops=args.peak_gflops,
+                  measured_peak=measured)  # fmt: skip
     print_table(rep)
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "profile_closed_loop.json"), rep)

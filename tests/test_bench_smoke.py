@@ -1,6 +1,7 @@
 """The benchmark and profiling scripts of experiments/: smoke runs at tiny sizes (they run and
-agree with NumPy), the profile's assumed FLOP peak against its closed form, and the GPU device
-script's package lists against pyproject.toml."""
+agree with NumPy), the profile's assumed FLOP peak against its closed form, the measured peak's
+FMA kernel against its closed-form result, and the GPU device script's package lists against
+pyproject.toml."""
 
 from __future__ import annotations
 
@@ -104,6 +105,14 @@ def test_profile_closed_loop_smoke(tmp_path):
     busy_peak = peak * min(loop["cores_busy"], cores) / cores
     busy_share = loop["achieved_gflops"] / busy_peak
     assert loop["fraction_of_peak_of_busy_cores"] == pytest.approx(busy_share)
+    # the measured FMA peak (experiments/fma_peak.py) where this machine has a C compiler
+    mp = rep["measured_peak"]
+    if _load("fma_peak").find_compiler() is None:
+        assert mp is None and loop["fraction_of_measured_peak"] is None
+    else:
+        assert mp["gflops"] > 0
+        assert loop["fraction_of_measured_peak"] == pytest.approx(
+            loop["achieved_gflops"] / mp["gflops"])
     assert (tmp_path / "profile_closed_loop.json").exists()
 
 
@@ -133,6 +142,22 @@ def test_profile_peak_counts_the_fma_width_the_cores_execute(vendor, family, avx
     assert cores == 2
     assert peak == pytest.approx(2 * 2.59609 * 2 * lanes * 2)
     assert f"{lanes} fp32 lanes" in why
+
+
+def test_fma_kernel_runs_every_fma_it_counts(tmp_path):
+    # experiments/fma_peak.py's measured peak counts 2 flop per FMA of CHAINS chains x lanes x
+    # iterations x threads; with m = c = 1 each chain k ends at k + iterations, exact in float32
+    # (closed form: `expected_checksum`), so a kernel that ran fewer iterations, chains or lanes
+    # than it counts would fail
+    fma = _load("fma_peak")
+    cc = fma.find_compiler()
+    if cc is None:
+        pytest.skip("no C compiler on PATH")
+    for vector_bytes in fma.VECTOR_BYTES:
+        r = fma.run(fma.build(str(tmp_path), vector_bytes, cc), 1000, 2)
+        assert r["lanes"] == vector_bytes // 4
+        assert r["checksum"] == fma.expected_checksum(1000, r["lanes"])
+        assert r["flops"] == 2 * 1000 * 2 * r["lanes"] * fma.CHAINS
 
 
 def test_numpy_closed_loop_matches_jax(x64):
