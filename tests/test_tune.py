@@ -534,8 +534,9 @@ def test_targets_do_not_move_with_the_tuned_parameters():
     from tvsjax import simulate as sim
 
     sc = sim.Scenario.default(man.constant_velocity_turn(12.0, 90.0, t_ramp=0.2, duration=1.0))
-    res = jax.vmap(lambda s: sim.simulate(s, sim.SimConfig(duration=1.0)))(
-        sim.stack_scenarios([sc]))
+    # the library's jitted batch (one compiled program; an eager vmap of `simulate` runs the
+    # code around the period scan op by op, ~5 s more of the suite's time)
+    res = sim.simulate_batch(sim.stack_scenarios([sc]), sim.SimConfig(duration=1.0))
     one = jax.tree.map(lambda a: a[0], res)
     w = tune.default_spec().objective
     other = tune.apply_theta(sc.controller, {"ku": jnp.asarray(-1.0),
