@@ -96,6 +96,17 @@ def find_compiler() -> str | None:
     return None
 
 
+def compiler_works(workdir: str, cc: str) -> bool:
+    """Whether `cc` compiles and links a trivial threaded C program (its headers and libraries
+    are there), so that a failure of `build` is the kernel's, not the toolchain's."""
+    src = os.path.join(workdir, "probe.c")
+    with open(src, "w") as fh:
+        fh.write("#include <pthread.h>\n#include <stdio.h>\nint main(void) { return 0; }\n")
+    p = subprocess.run([*cc.split(), "-pthread", src, "-o", os.path.join(workdir, "probe")],
+                       capture_output=True, text=True)  # fmt: skip
+    return p.returncode == 0
+
+
 def build(workdir: str, vector_bytes: int, cc: str) -> str:
     """Compile the kernel for `vector_bytes`-byte vectors into `workdir`; returns the
     executable's path. Raises RuntimeError with the compiler's message where it fails."""
@@ -109,7 +120,7 @@ def build(workdir: str, vector_bytes: int, cc: str) -> str:
         p = subprocess.run([*base, *arch, src, "-o", exe], capture_output=True, text=True)
         if p.returncode == 0:
             return exe
-        err = p.stderr.strip()
+        err = p.stderr.strip() or f"exit status {p.returncode}, no message"
     raise RuntimeError(f"{cc} could not compile the FMA kernel: {err[-500:]}")
 
 

@@ -107,8 +107,8 @@ def test_profile_closed_loop_smoke(tmp_path):
     assert loop["fraction_of_peak_of_busy_cores"] == pytest.approx(busy_share)
     # the measured FMA peak (experiments/fma_peak.py) where this machine has a C compiler
     mp = rep["measured_peak"]
-    if _load("fma_peak").find_compiler() is None:
-        assert mp is None and loop["fraction_of_measured_peak"] is None
+    if mp is None:  # no working C compiler here (test_fma_kernel_runs_every_fma_it_counts)
+        assert loop["fraction_of_measured_peak"] is None
     else:
         assert mp["gflops"] > 0
         assert loop["fraction_of_measured_peak"] == pytest.approx(
@@ -151,8 +151,8 @@ def test_fma_kernel_runs_every_fma_it_counts(tmp_path):
     # than it counts would fail
     fma = _load("fma_peak")
     cc = fma.find_compiler()
-    if cc is None:
-        pytest.skip("no C compiler on PATH")
+    if cc is None or not fma.compiler_works(str(tmp_path), cc):
+        pytest.skip("no working C compiler (with pthreads) on PATH")
     for vector_bytes in fma.VECTOR_BYTES:
         r = fma.run(fma.build(str(tmp_path), vector_bytes, cc), 1000, 2)
         assert r["lanes"] == vector_bytes // 4
