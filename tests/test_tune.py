@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import shutil
 import tomllib
@@ -494,21 +495,28 @@ def test_cli_show_config_and_errors(tmp_path, capsys):
     assert "nothing to resume" in capsys.readouterr().err
 
 
-def test_controller_tire_alone_fits_vehicle_data():
-    # The plant's tire is PER's fit on a road with mu_road = 2/3 (TVS_SPEC 4 decision), so the
-    # vehicle's own force samples are reproduced by that model to round-off of the integrator
-    # (~2 N); PER's Calspan fit (the start) misses them by hundreds of N.
+@functools.cache
+def _sine_steer_and_braking():
+    """(scenarios, result) of two 1.5 s runs of PER's car, a 60° sine steer at 12 m/s and a
+    braking from 18 m/s, simulated once for the tests that read recorded plant signals."""
     from tvsjax import manoeuvres as man
     from tvsjax import simulate as sim
-    from tvsjax import tire
 
     ms = [
         man.sine_steer(12.0, 60.0, freq=0.5, t_start=0.2, duration=1.5),
         man.braking(18.0, t_brake=0.3, duration=1.5),
     ]
-    res = sim.simulate_batch(
-        sim.stack_scenarios([sim.Scenario.default(m) for m in ms]), sim.SimConfig(duration=1.5)
-    )
+    scenarios = sim.stack_scenarios([sim.Scenario.default(m) for m in ms])
+    return scenarios, sim.simulate_batch(scenarios, sim.SimConfig(duration=1.5))
+
+
+def test_controller_tire_alone_fits_vehicle_data():
+    # The plant's tire is PER's fit on a road with mu_road = 2/3 (TVS_SPEC 4 decision), so the
+    # vehicle's own force samples are reproduced by that model to round-off of the integrator
+    # (~2 N); PER's Calspan fit (the start) misses them by hundreds of N.
+    from tvsjax import tire
+
+    _, res = _sine_steer_and_braking()
     data = tune.vehicle_tire_data(res)
     assert len(data) > 500
 
@@ -529,14 +537,10 @@ def test_controller_tire_alone_fits_vehicle_data():
 
 def test_targets_do_not_move_with_the_tuned_parameters():
     # the yaw target is the job's reference vehicle: the same for PER's controller and a
-    # controller with another K_u and r_max, on the same recorded plant signals
-    from tvsjax import manoeuvres as man
-    from tvsjax import simulate as sim
-
-    sc = sim.Scenario.default(man.constant_velocity_turn(12.0, 90.0, t_ramp=0.2, duration=1.0))
-    # the library's jitted batch (one compiled program; an eager vmap of `simulate` runs the
-    # code around the period scan op by op, ~5 s more of the suite's time)
-    res = sim.simulate_batch(sim.stack_scenarios([sc]), sim.SimConfig(duration=1.0))
+    # controller with another K_u and r_max, on the same recorded plant signals (the sine
+    # steer of the runs above)
+    scenarios, res = _sine_steer_and_braking()
+    sc = jax.tree.map(lambda a: a[0], scenarios)
     one = jax.tree.map(lambda a: a[0], res)
     w = tune.default_spec().objective
     other = tune.apply_theta(sc.controller, {"ku": jnp.asarray(-1.0),
@@ -544,12 +548,14 @@ def test_targets_do_not_move_with_the_tuned_parameters():
     a = tune.yaw_target(one, sc, w)
     b = tune.yaw_target(one, eqx.tree_at(lambda s: s.controller, sc, other), w)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # closed form (module docstring of tvsjax.tuning.objective) at the last sample
+    # closed form (module docstring of tvsjax.tuning.objective) at every sample, where the
+    # linear target is below the friction cap and where it is capped
     tr = one.trace
-    v = float(np.hypot(tr.vx[-1], tr.vy[-1]))
-    lin = float(tr.delta[-1]) * v / (1.575 + w["target_understeer"] * v * v)
+    v = np.hypot(np.asarray(tr.vx), np.asarray(tr.vy))
+    lin = np.asarray(tr.delta) * v / (1.575 + w["target_understeer"] * v * v)
     cap = w["target_ay"] * float(jnp.mean(sc.plant.mu_road)) / v
-    assert float(a[-1]) == pytest.approx(np.clip(lin, -cap, cap), rel=1e-3)
+    assert 0 < np.sum(np.abs(lin) > cap) < len(lin)
+    np.testing.assert_allclose(np.asarray(a), np.clip(lin, -cap, cap), rtol=1e-3, atol=1e-5)
 
 
 def test_library_messages_speak_run_directories_not_flags(tmp_path):
