@@ -6,7 +6,7 @@ clock × 2 FMA ports × SIMD lanes × 2. Its clock is what `lscpu` says (a VM of
 BogoMIPS, twice the base clock), not the clock the cores run at under load, which on a VM
 with boost is higher; and it does not know whether the host gives each vCPU a whole core.
 This script measures instead: a C kernel (generated here, compiled with the C compiler found
-on PATH, `-O2 -march=native`) runs `CHAINS` independent chains of vector FMAs
+on PATH, `-O2 -ffp-contract=fast -march=native`) runs `CHAINS` independent chains of vector FMAs
 (`a = a * m + c` on GCC/Clang vectors of 16, 32 and 64 bytes, which the compiler maps to the
 widest registers the CPU has, splitting wider ones) on one thread per core, with m and c read
 at run time so that nothing folds away. The best rate over the vector widths and `repeats`
@@ -14,6 +14,11 @@ runs is the measured peak. Every FMA counts 2 flop, as XLA's cost analysis count
 and an add. A check run with m = c = 1 returns the sum of the chains' final values, which is
 exact in float32 for few iterations: `tests/test_bench_smoke.py` compares it with its closed
 form, so the kernel runs as many iterations, chains and lanes as it counts.
+
+On a shared VM the kernel measures what the cores give at the time: 279–433 GFLOP/s on
+session 35's 2-core Zen 5 VM at different hours, against the formula's fixed 332. So set the
+loop's rate against the peak measured in the same run (`profile_closed_loop.py` runs the
+kernel just before it times the loop), not against a number from another hour.
 
 Needs a C compiler (`CC`, else `cc`, `gcc` or `clang` on PATH); without one `measure` returns
 None and says why. No part of the package uses it.
@@ -114,7 +119,10 @@ def build(workdir: str, vector_bytes: int, cc: str) -> str:
     with open(src, "w") as fh:
         fh.write(C_SOURCE)
     exe = os.path.join(workdir, f"fma{vector_bytes}")
-    base = [*cc.split(), "-O2", "-pthread", f"-DVBYTES={vector_bytes}", f"-DCHAINS={CHAINS}"]
+    # -ffp-contract=fast: `a * m + c` as one FMA (GCC's default in GNU C, Clang's only within
+    # a statement), so a compiler's default cannot halve the kernel's rate
+    base = [*cc.split(), "-O2", "-ffp-contract=fast", "-pthread", f"-DVBYTES={vector_bytes}",
+            f"-DCHAINS={CHAINS}"]  # fmt: skip
     err = ""
     for arch in (["-march=native"], []):  # some compilers (or CPUs) know no -march=native
         p = subprocess.run([*base, *arch, src, "-o", exe], capture_output=True, text=True)
@@ -179,7 +187,8 @@ def measure(threads: int | None = None, seconds: float = 0.5, repeats: int = 3) 
                             for b in VECTOR_BYTES},  # fmt: skip
         "compiler": cc,
         "basis": f"measured: {CHAINS} FMA chains per thread on {threads} thread(s), best of "
-        f"{repeats} runs of ~{seconds:g} s, {all_b}-byte vectors ({cc} -O2 -march=native)",
+        f"{repeats} runs of ~{seconds:g} s, {all_b}-byte vectors ({cc} -O2 -ffp-contract=fast "
+        "-march=native)",
     }
 
 
