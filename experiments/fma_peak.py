@@ -170,13 +170,17 @@ def measure(threads: int | None = None, seconds: float = 0.5, repeats: int = 3) 
         except RuntimeError as exc:
             print(f"fma_peak: {exc}", file=sys.stderr)
             return None
-        for b, exe in exes.items():
-            probe = run(exe, 200_000, 1, 0.9999999, 1e-7)
-            iters = max(1000, int(200_000 * seconds / max(probe["seconds"], 1e-6)))
-            for label, t in (("all", threads), ("one", 1)):
-                rates = [run(exe, iters, t, 0.9999999, 1e-7)["gflops"] for _ in range(repeats)]
-                key = (label, b)
-                best[key] = max(rates)
+        try:
+            for b, exe in exes.items():
+                probe = run(exe, 200_000, 1, 0.9999999, 1e-7)
+                iters = max(1000, int(200_000 * seconds / max(probe["seconds"], 1e-6)))
+                for label, t in (("all", threads), ("one", 1)):
+                    rates = [run(exe, iters, t, 0.9999999, 1e-7)["gflops"]
+                             for _ in range(repeats)]  # fmt: skip
+                    best[label, b] = max(rates)
+        except (subprocess.CalledProcessError, ValueError, IndexError) as exc:
+            print(f"fma_peak: the FMA kernel did not run: {exc}", file=sys.stderr)
+            return None
     all_b = max(VECTOR_BYTES, key=lambda b: best["all", b])
     return {
         "gflops": best["all", all_b],
@@ -187,8 +191,8 @@ def measure(threads: int | None = None, seconds: float = 0.5, repeats: int = 3) 
                             for b in VECTOR_BYTES},  # fmt: skip
         "compiler": cc,
         "basis": f"measured: {CHAINS} FMA chains per thread on {threads} thread(s), best of "
-        f"{repeats} runs of ~{seconds:g} s, {all_b}-byte vectors ({cc} -O2 -ffp-contract=fast "
-        "-march=native)",
+        f"{repeats} runs of ~{seconds:g} s, {all_b}-byte vectors ({cc} -O2 -ffp-contract=fast, "
+        "-march=native where the compiler takes it)",
     }
 
 
@@ -198,6 +202,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=0.5, help="length of each timed run")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
+    if args.threads is not None and not 1 <= args.threads <= 256:
+        ap.error(f"--threads must be between 1 and 256, got {args.threads}")
+    if not args.seconds > 0 or args.repeats < 1:
+        ap.error("--seconds must be positive and --repeats at least 1")
     rep = measure(args.threads, args.seconds, args.repeats)
     if rep is None:
         return 1
