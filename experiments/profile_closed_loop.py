@@ -34,7 +34,7 @@ stages run without the patch coverage, as `tvsjax simulate` and the tuner do), a
   skips it): a compiled kernel of independent vector FMAs on one thread per core, run before
   the loop is timed. The formula's clock is lscpu's (BogoMIPS / 2, the base clock, on a VM
   that reports no maximum), and the cores may run faster under load: on session 35's Zen 5
-  VM the kernel reached 341-433 GFLOP/s against the formula's 332 (and 279 in a slow hour:
+  VM the kernel reached 341-433 GFLOP/s against the formula's 332 (and 268-279 in a slow hour:
   it measures what the VM gives at the time, as the loop's own timing does). Each full-loop
   row gives its share of both; the larger peak gives the stricter share.
 

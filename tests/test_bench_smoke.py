@@ -157,6 +157,7 @@ def test_fma_kernel_runs_every_fma_it_counts(tmp_path):
         r = fma.run(fma.build(str(tmp_path), vector_bytes, cc), 1000, 2)
         assert r["lanes"] == vector_bytes // 4
         assert r["checksum"] == fma.expected_checksum(1000, r["lanes"])
+        # and it reports the iterations, threads and chains it was asked for (2 flop per FMA)
         assert r["flops"] == 2 * 1000 * 2 * r["lanes"] * fma.CHAINS
 
 
